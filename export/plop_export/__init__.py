@@ -1,0 +1,1 @@
+"""plop_export: prune, export to ONNX, quantise, verify and bundle a PLOP checkpoint."""

@@ -1,0 +1,239 @@
+"""PLOP in PyTorch (Buhet et al., CoRL 2020), as laid out in DESIGN.md.
+
+Encoders: VGG16 on the front camera, 3D convolutions on the 20-frame BEV stack, an LSTM on the ego
+past and one LSTM shared by all neighbours. Heads: per command, a 3-FC stack on [image code, BEV
+code, ego code] (4 stacks, the command input selects one); one 3-FC stack shared by all neighbours
+on [BEV code, neighbour code]; a U-Net decoder over the VGG stages for segmentation.
+
+Each head emits, per mode k, D polynomial coefficients per axis (scaled so a unit raw output
+moves the agent ``coef_scale`` metres at the horizon), T positive sigmas per axis
+(softplus + ``sigma_min``) and a logit; the weights are the softmax over modes.
+
+The forward has no Python control flow on tensor values or on the neighbour count, so torch.fx
+and torch.export trace it and the exporter can prune outputs from the traced graph.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from plop_runtime.config import PLOPConfig
+from plop_runtime.spec import OUTPUT_NAMES
+
+
+def _conv_block(cin: int, cout: int, depth: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(depth):
+        layers += [nn.Conv2d(cin if i == 0 else cout, cout, 3, padding=1), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers)
+
+
+class VGGEncoder(nn.Module):
+    """VGG16 feature stages; returns the 5 pooled stage outputs (finest first)."""
+
+    def __init__(self, cfg: PLOPConfig) -> None:
+        super().__init__()
+        widths = (3,) + tuple(cfg.vgg_widths)
+        self.stages = nn.ModuleList(_conv_block(widths[i], widths[i + 1], cfg.vgg_depths[i]) for i in range(5))
+        self.pool = nn.MaxPool2d(2, 2)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        feats = []
+        for stage in self.stages:
+            x = self.pool(stage(x))  # (B, C_i, H / 2^i, W / 2^i)
+            feats.append(x)
+        return feats
+
+
+class ImageCode(nn.Module):
+    def __init__(self, cfg: PLOPConfig) -> None:
+        super().__init__()
+        h, w = cfg.vgg_stage_sizes[-1]
+        self.reduce = nn.Conv2d(cfg.vgg_widths[-1], cfg.image_code_channels, 1)
+        self.fc = nn.Linear(cfg.image_code_channels * h * w, cfg.image_code)
+
+    def forward(self, top: torch.Tensor) -> torch.Tensor:
+        x = F.relu(self.reduce(top))  # (B, c, h, w)
+        return F.relu(self.fc(x.flatten(1)))  # (B, image_code)
+
+
+class BEVEncoder(nn.Module):
+    """3D convolutions over (C, F, X, Y), each block halving time and space, then an FC code."""
+
+    def __init__(self, cfg: PLOPConfig) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = cfg.bev_shape[0]
+        f, x, y = cfg.bev_shape[1:]
+        for cout in cfg.bev_widths:
+            layers += [nn.Conv3d(cin, cout, 3, stride=1, padding=1), nn.ReLU(inplace=True),
+                       nn.Conv3d(cout, cout, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
+            cin = cout
+            f, x, y = (f + 1) // 2, (x + 1) // 2, (y + 1) // 2
+        layers += [nn.Conv3d(cin, cfg.bev_code_channels, 1), nn.ReLU(inplace=True)]
+        self.convs = nn.Sequential(*layers)
+        self.fc = nn.Linear(cfg.bev_code_channels * f * x * y, cfg.bev_code)
+
+    def forward(self, bev: torch.Tensor) -> torch.Tensor:
+        x = self.convs(bev)  # (B, c, f, x, y)
+        return F.relu(self.fc(x.flatten(1)))  # (B, bev_code)
+
+
+class TrackEncoder(nn.Module):
+    """LSTM over a track of positions; the code is the last hidden state."""
+
+    def __init__(self, hidden: int, scale: float) -> None:
+        super().__init__()
+        self.lstm = nn.LSTM(2, hidden, batch_first=True)
+        self.scale = scale
+
+    def forward(self, track: torch.Tensor) -> torch.Tensor:
+        out, _ = self.lstm(track / self.scale)  # (B, P, H)
+        return out[:, -1]  # (B, H)
+
+
+class MixtureHead(nn.Module):
+    """3 FC layers to K modes of polynomial means, per-step sigmas and weights.
+
+    The first layer takes the concatenation of its input codes; it is stored as one Linear per
+    input so a code shared by many agents (the BEV code for the neighbours) is projected once and
+    broadcast, which is the same function as the FC on the concatenation.
+    """
+
+    def __init__(self, in_dims: tuple[int, ...], hidden: tuple[int, int], cfg: PLOPConfig) -> None:
+        super().__init__()
+        self.first = nn.ModuleList(nn.Linear(d, hidden[0], bias=(i == 0)) for i, d in enumerate(in_dims))
+        self.second = nn.Linear(hidden[0], hidden[1])
+        k, t, d = cfg.num_modes, cfg.horizon, cfg.degree
+        self.out = nn.Linear(hidden[1], k * (2 * d + 2 * t + 1))
+        self.k, self.t, self.d = k, t, d
+        self.sigma_min = cfg.sigma_min
+        horizon_s = cfg.horizon * cfg.dt
+        # coef_j = raw_j * scale / H^p_j: a unit raw coefficient moves `coef_scale` m at the horizon.
+        p = torch.arange(d, 0, -1, dtype=torch.float32)
+        self.register_buffer("coef_gain", cfg.coef_scale / horizon_s ** p, persistent=False)
+
+    def forward(self, *codes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        h = self.first[0](codes[0])
+        for layer, code in zip(self.first[1:], codes[1:]):
+            h = h + layer(code)
+        h = F.relu(h)  # (..., H0)
+        h = F.relu(self.second(h))  # (..., H1)
+        raw = self.out(h)  # (..., K*(2D+2T+1))
+        lead = raw.shape[:-1]
+        k, d, t = self.k, self.d, self.t
+        coef_raw, sigma_raw, logits = torch.split(raw, [k * 2 * d, k * 2 * t, k], dim=-1)
+        coef = coef_raw.unflatten(-1, (k, 2, d)) * self.coef_gain  # (..., K, 2, D)
+        sigma = F.softplus(sigma_raw.unflatten(-1, (k, 2, t))) + self.sigma_min  # (..., K, 2, T)
+        pi = torch.softmax(logits, dim=-1)  # (..., K)
+        del lead
+        return coef, sigma, pi
+
+
+class SegDecoder(nn.Module):
+    """U-Net decoder: from the coarsest VGG stage up to the input size, with a skip per stage."""
+
+    def __init__(self, cfg: PLOPConfig) -> None:
+        super().__init__()
+        enc = tuple(cfg.vgg_widths)  # finest .. coarsest
+        sizes = cfg.vgg_stage_sizes
+        self.sizes = tuple(reversed(sizes[:-1])) + (cfg.image_size,)  # target size of each up step
+        blocks = []
+        cin = enc[-1]
+        skips = tuple(reversed(enc[:-1])) + (0,)
+        for cout, skip in zip(cfg.seg_widths, skips):
+            blocks.append(nn.Sequential(nn.Conv2d(cin + skip, cout, 3, padding=1), nn.ReLU(inplace=True),
+                                        nn.Conv2d(cout, cout, 3, padding=1), nn.ReLU(inplace=True)))
+            cin = cout
+        self.blocks = nn.ModuleList(blocks)
+        self.classify = nn.Conv2d(cin, cfg.num_seg_classes, 1)
+
+    def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        x = feats[-1]
+        skips = list(reversed(feats[:-1]))
+        for i, block in enumerate(self.blocks):
+            x = F.interpolate(x, size=self.sizes[i], mode="bilinear", align_corners=False)
+            if i < len(skips):
+                x = torch.cat([x, skips[i]], dim=1)
+            x = block(x)
+        return self.classify(x)  # (B, classes, H, W)
+
+
+class PLOP(nn.Module):
+    """The full network. ``forward`` returns a dict keyed by ``plop_runtime.spec.OUTPUT_NAMES``.
+
+    Inputs (see plop_runtime.spec.INPUTS):
+        image (B, 3, H, W) float32 normalised RGB
+        bev (B, 5, F, X, Y) float32
+        ego_past (B, P, 2) float32, ego frame, last row the current position (0, 0)
+        command (B,) int64 index into config.commands
+        nbr_past (B, N, Pn, 2) float32 ego frame; N may be 0..max_neighbours
+        nbr_mask (B, N) float32, 1 present / 0 absent
+    Outputs:
+        ego_coef (B, K, 2, D), ego_sigma (B, K, 2, T), ego_pi (B, K)
+        nbr_coef (B, N, K, 2, D), nbr_sigma (B, N, K, 2, T), nbr_pi (B, N, K)
+        seg_logits (B, classes, H, W)
+    Absent neighbours get finite outputs computed from a zero track; callers ignore them.
+    """
+
+    output_names = OUTPUT_NAMES
+
+    def __init__(self, config: PLOPConfig) -> None:
+        super().__init__()
+        self.config = config
+        cfg = config
+        self.image_encoder = VGGEncoder(cfg)
+        self.image_code = ImageCode(cfg)
+        self.bev_encoder = BEVEncoder(cfg)
+        self.ego_encoder = TrackEncoder(cfg.ego_hidden, cfg.track_scale)
+        self.nbr_encoder = TrackEncoder(cfg.nbr_hidden, cfg.track_scale)
+        self.ego_heads = nn.ModuleList(MixtureHead((cfg.image_code, cfg.bev_code, cfg.ego_hidden), cfg.ego_fc, cfg)
+                                       for _ in cfg.commands)
+        self.nbr_head = MixtureHead((cfg.nbr_hidden, cfg.bev_code), cfg.nbr_fc, cfg)
+        self.seg_decoder = SegDecoder(cfg)
+        self.register_buffer("command_ids", torch.arange(cfg.num_commands), persistent=False)
+
+    def forward(self, image: torch.Tensor, bev: torch.Tensor, ego_past: torch.Tensor, command: torch.Tensor,
+                nbr_past: torch.Tensor, nbr_mask: torch.Tensor) -> dict[str, torch.Tensor]:
+        feats = self.image_encoder(image)  # 5 x (B, C_i, H_i, W_i)
+        img_code = self.image_code(feats[-1])  # (B, Ci)
+        bev_code = self.bev_encoder(bev)  # (B, Cb)
+        ego_code = self.ego_encoder(ego_past)  # (B, He)
+
+        # Every command's stack runs; a one-hot selects the commanded one (no data-dependent branch).
+        per_cmd = [head(img_code, bev_code, ego_code) for head in self.ego_heads]
+        coef_all = torch.stack([c for c, _, _ in per_cmd], dim=1)  # (B, 4, K, 2, D)
+        sigma_all = torch.stack([s for _, s, _ in per_cmd], dim=1)  # (B, 4, K, 2, T)
+        pi_all = torch.stack([p for _, _, p in per_cmd], dim=1)  # (B, 4, K)
+        onehot = (command[:, None] == self.command_ids[None, :]).to(coef_all.dtype)  # (B, 4)
+        ego_coef = torch.einsum("bc,bckad->bkad", onehot, coef_all)  # (B, K, 2, D)
+        ego_sigma = torch.einsum("bc,bckat->bkat", onehot, sigma_all)  # (B, K, 2, T)
+        ego_pi = torch.einsum("bc,bck->bk", onehot, pi_all)  # (B, K)
+
+        present = nbr_mask[:, :, None, None] > 0.5  # (B, N, 1, 1)
+        tracks = torch.where(present, nbr_past, torch.zeros_like(nbr_past))  # (B, N, Pn, 2)
+        nbr_code = self.nbr_encoder(tracks.flatten(0, 1)).unflatten(0, tracks.shape[:2])  # (B, N, Hn)
+        nbr_coef, nbr_sigma, nbr_pi = self.nbr_head(nbr_code, bev_code[:, None, :])  # (B, N, K, ...)
+
+        seg_logits = self.seg_decoder(feats)  # (B, classes, H, W)
+        return {"ego_coef": ego_coef, "ego_sigma": ego_sigma, "ego_pi": ego_pi,
+                "nbr_coef": nbr_coef, "nbr_sigma": nbr_sigma, "nbr_pi": nbr_pi, "seg_logits": seg_logits}
+
+    def example_inputs(self, batch: int = 1, neighbours: int | None = None, seed: int = 0) -> dict[str, torch.Tensor]:
+        """Random inputs of the right shapes (for tracing and tests; real data for anything else)."""
+        cfg = self.config
+        n = cfg.max_neighbours if neighbours is None else neighbours
+        g = torch.Generator().manual_seed(seed)
+        return {
+            "image": torch.randn(batch, 3, cfg.image_height, cfg.image_width, generator=g),
+            "bev": torch.rand(batch, *cfg.bev_shape, generator=g),
+            "ego_past": torch.cumsum(torch.randn(batch, cfg.ego_past, 2, generator=g), 1),
+            "command": torch.randint(0, cfg.num_commands, (batch,), generator=g),
+            "nbr_past": 10 * torch.randn(batch, n, cfg.nbr_past, 2, generator=g),
+            "nbr_mask": (torch.rand(batch, n, generator=g) > 0.3).float(),
+        }
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())

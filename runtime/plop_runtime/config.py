@@ -1,0 +1,234 @@
+"""The model configuration: one frozen, versioned dataclass shared by training, export and runtime.
+
+It lives in the runtime because the runtime must rebuild the exact preprocessing geometry from a
+bundle's manifest without torch. ``plop_deploy`` re-exports it as ``PLOPConfig``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+CONFIG_VERSION = 1
+
+COMMANDS = ("follow", "left", "straight", "right")
+SEG_CLASSES = ("void", "vehicle", "pedestrian", "traffic_sign", "lane_marking", "road", "sidewalk")
+AGENT_CLASSES = ("two_wheeler", "car", "truck")
+AGENT_STATES = ("parked", "stopped", "dynamic")
+BEV_CHANNELS = ("mean_dx", "mean_dy", "state", "class", "lidar_count")
+
+
+@dataclass(frozen=True)
+class PLOPConfig:
+    """Everything that fixes the PLOP graph and the preprocessing around it.
+
+    Geometry follows the paper: ego frame at the current time, x forward, y to the left, metres,
+    10 Hz. Widths are free: presets below. Times: the past of length P covers
+    t = -(P-1)*dt .. 0 (the last row is the current position); the future covers t = dt .. T*dt.
+    """
+
+    name: str = "custom"
+    version: int = CONFIG_VERSION
+    # Trajectory head geometry.
+    num_modes: int = 12  # K
+    horizon: int = 40  # T future steps
+    dt: float = 0.1  # s
+    degree: int = 4  # polynomial degree, no constant term
+    ego_past: int = 20  # steps (2 s)
+    nbr_past: int = 10  # steps (1 s)
+    max_neighbours: int = 10  # N
+    commands: tuple[str, ...] = COMMANDS
+    seg_classes: tuple[str, ...] = SEG_CLASSES
+    # Bird's-eye view: 20 stacked frames of 121 x 21 one-metre cells, 5 channels.
+    bev_frames: int = 20
+    bev_x_range: tuple[float, float] = (-60.5, 60.5)
+    bev_y_range: tuple[float, float] = (-10.5, 10.5)
+    bev_cell: float = 1.0
+    bev_capture_margin: tuple[float, float] = (30.0, 10.0)  # m kept around the grid for past frames
+    lidar_ground_z: float = 0.25  # m above the road in the ego frame; lower points are ground
+    # Camera.
+    image_height: int = 224
+    image_width: int = 400
+    image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # RGB, on 0..1 values
+    image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    # Widths.
+    vgg_widths: tuple[int, ...] = (64, 128, 256, 512, 512)
+    vgg_depths: tuple[int, ...] = (2, 2, 3, 3, 3)
+    image_code: int = 512
+    image_code_channels: int = 32  # 1x1 reduction before the image code FC
+    bev_widths: tuple[int, ...] = (32, 64, 128)
+    bev_code: int = 512
+    bev_code_channels: int = 32
+    ego_hidden: int = 64  # ego LSTM
+    nbr_hidden: int = 64  # neighbour LSTM (shared)
+    ego_fc: tuple[int, int] = (512, 512)  # hidden sizes of each ego 3-FC stack
+    nbr_fc: tuple[int, int] = (256, 256)
+    seg_widths: tuple[int, ...] = (256, 128, 64, 32, 32)  # decoder, coarse to fine
+    # Output parameterisation.
+    sigma_min: float = 0.03  # m, floor on every sigma
+    coef_scale: float = 10.0  # m reached at the horizon by a unit raw coefficient
+    track_scale: float = 10.0  # m, tracks are divided by it before the LSTMs
+    # Loss.
+    alpha_y: float = 3.0
+    seg_weight: float = 1.0
+    # How a missing past step of a track is filled (the health report flags it).
+    gap_fill: str = "linear"  # "linear" interpolation inside, hold the ends
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, what: str) -> None:
+            if not cond:
+                raise ConfigError(f"PLOPConfig {self.name!r}: {what}")
+
+        need(self.version <= CONFIG_VERSION, f"version {self.version} is newer than {CONFIG_VERSION}; upgrade plop-deploy")
+        need(self.num_modes >= 1, f"num_modes must be >= 1, got {self.num_modes}")
+        need(self.horizon >= 1, f"horizon must be >= 1, got {self.horizon}")
+        need(self.dt > 0, f"dt must be > 0, got {self.dt}")
+        need(self.degree >= 1, f"degree must be >= 1, got {self.degree}")
+        need(self.ego_past >= 2 and self.nbr_past >= 2, "ego_past and nbr_past must be >= 2")
+        need(self.max_neighbours >= 1, f"max_neighbours must be >= 1, got {self.max_neighbours}")
+        need(len(self.commands) >= 1 and len(set(self.commands)) == len(self.commands), "commands must be unique and non-empty")
+        need(len(self.seg_classes) >= 2, "need at least two segmentation classes")
+        need(self.bev_frames >= 1, "bev_frames must be >= 1")
+        need(self.bev_x_range[1] > self.bev_x_range[0] and self.bev_y_range[1] > self.bev_y_range[0], "empty BEV range")
+        need(self.bev_cell > 0, "bev_cell must be > 0")
+        need(len(self.vgg_widths) == 5 and len(self.vgg_depths) == 5, "VGG has 5 stages: vgg_widths and vgg_depths need 5 entries")
+        need(len(self.seg_widths) == 5, "seg_widths needs 5 entries (one per decoder stage)")
+        need(self.image_height >= 32 and self.image_width >= 32, "image must be at least 32x32 (5 poolings)")
+        need(len(self.image_mean) == 3 and len(self.image_std) == 3 and min(self.image_std) > 0, "image_mean/std need 3 values, std > 0")
+        need(self.sigma_min > 0, "sigma_min must be > 0")
+        need(self.gap_fill in ("linear", "hold"), f"gap_fill must be 'linear' or 'hold', got {self.gap_fill!r}")
+        need(all(w >= 1 for w in self.vgg_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")
+
+    # Derived geometry.
+    @property
+    def bev_size(self) -> tuple[int, int]:
+        """(X cells, Y cells), e.g. (121, 21)."""
+        nx = int(round((self.bev_x_range[1] - self.bev_x_range[0]) / self.bev_cell))
+        ny = int(round((self.bev_y_range[1] - self.bev_y_range[0]) / self.bev_cell))
+        return nx, ny
+
+    @property
+    def bev_shape(self) -> tuple[int, int, int, int]:
+        """Model BEV input without batch: (C=5, F=20, X=121, Y=21)."""
+        nx, ny = self.bev_size
+        return (len(BEV_CHANNELS), self.bev_frames, nx, ny)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.image_height, self.image_width
+
+    @property
+    def num_commands(self) -> int:
+        return len(self.commands)
+
+    @property
+    def num_seg_classes(self) -> int:
+        return len(self.seg_classes)
+
+    @property
+    def vgg_stage_sizes(self) -> tuple[tuple[int, int], ...]:
+        """Spatial size after each of the 5 VGG poolings (floor halving)."""
+        h, w = self.image_height, self.image_width
+        sizes = []
+        for _ in range(5):
+            h, w = h // 2, w // 2
+            sizes.append((h, w))
+        return tuple(sizes)
+
+    def command_index(self, command: str) -> int:
+        from .errors import CommandError
+
+        try:
+            return self.commands.index(command)
+        except ValueError:
+            raise CommandError(f"unknown command {command!r}; expected one of {list(self.commands)}") from None
+
+    # Serialisation.
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PLOPConfig":
+        if not isinstance(data, dict):
+            raise ConfigError(f"a config must be a JSON object, got {type(data).__name__}")
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ConfigError(f"unknown config fields {unknown}; this plop-deploy knows {sorted(known)}")
+        kwargs = {}
+        for key, value in data.items():
+            kwargs[key] = tuple(value) if isinstance(value, list) else value
+        return cls(**kwargs)
+
+    @classmethod
+    def from_json(cls, text: str) -> "PLOPConfig":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"config is not valid JSON: {exc}") from None
+        return cls.from_dict(data)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json() + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "PLOPConfig":
+        return cls.from_json(Path(path).read_text())
+
+    @classmethod
+    def preset(cls, name: str) -> "PLOPConfig":
+        try:
+            return PRESETS[name]
+        except KeyError:
+            raise ConfigError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+    def replace(self, **changes: Any) -> "PLOPConfig":
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: dict[str, PLOPConfig] = {
+    # Full-width VGG16 at 224x400 (16:9 like CAM_FRONT, both sides a multiple of 8).
+    "paper": PLOPConfig(name="paper"),
+    # CPU-trainable in about ten minutes on two cores: same graph, narrow and a small image.
+    "small": PLOPConfig(
+        name="small",
+        image_height=96,
+        image_width=176,
+        vgg_widths=(16, 32, 48, 64, 64),
+        image_code=128,
+        image_code_channels=16,
+        bev_widths=(12, 24, 32),
+        bev_code=128,
+        bev_code_channels=16,
+        ego_hidden=48,
+        nbr_hidden=48,
+        ego_fc=(192, 192),
+        nbr_fc=(128, 128),
+        seg_widths=(64, 48, 32, 16, 16),
+    ),
+    # For tests: the same graph, as narrow as it goes.
+    "tiny": PLOPConfig(
+        name="tiny",
+        image_height=64,
+        image_width=112,
+        vgg_widths=(4, 8, 8, 16, 16),
+        image_code=32,
+        image_code_channels=4,
+        bev_widths=(4, 8, 8),
+        bev_code=32,
+        bev_code_channels=4,
+        ego_hidden=16,
+        nbr_hidden=16,
+        ego_fc=(32, 32),
+        nbr_fc=(32, 32),
+        seg_widths=(16, 8, 8, 8, 8),
+    ),
+}

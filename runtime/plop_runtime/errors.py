@@ -1,0 +1,104 @@
+"""One exception root for the whole project.
+
+Every failure a user can cause is a subclass of :class:`PlopError`; the message says what was
+expected, what was found and what to do. The toolchain (plop_deploy, plop_export) raises these too,
+so vehicle software and scripts catch one type.
+"""
+
+from __future__ import annotations
+
+
+class PlopError(Exception):
+    """Root of every error this project raises on purpose."""
+
+
+class ConfigError(PlopError, ValueError):
+    """A configuration value is out of range or inconsistent."""
+
+
+class InputError(PlopError, ValueError):
+    """A runtime input (image, sweep, detections, poses, command, timestamp) is unusable."""
+
+
+class CommandError(InputError):
+    """The navigation command is not one of the model's commands."""
+
+
+class TimestampError(InputError):
+    """A frame is not newer than the previous one."""
+
+
+class BundleError(PlopError):
+    """A deployment bundle cannot be used."""
+
+
+class BundleNotFoundError(BundleError, FileNotFoundError):
+    """The bundle folder or one of its files is missing."""
+
+
+class ManifestError(BundleError):
+    """plop.json is missing a field, malformed, or disagrees with the model it sits beside."""
+
+
+class SchemaVersionError(BundleError):
+    """The bundle was written by a newer schema than this runtime knows."""
+
+
+class IntegrityError(BundleError):
+    """A file's sha256 does not match the one recorded in the manifest."""
+
+
+class UnsafePathError(BundleError):
+    """A file reference points outside the bundle folder (absolute, '..', or a symlink out)."""
+
+
+class ModelFormatError(BundleError):
+    """The ONNX file is truncated, garbage, or not the graph the manifest describes."""
+
+
+class EngineError(PlopError):
+    """An inference engine failed to load or run."""
+
+
+class EngineUnavailableError(EngineError, ImportError):
+    """The requested engine is unknown or its package is not installed."""
+
+
+class FeedError(EngineError, ValueError):
+    """Feeds given to an engine do not match the declared inputs (names, dtypes, shapes)."""
+
+
+class DataError(PlopError):
+    """A dataset directory, drive log or sample shard is missing, partial or malformed."""
+
+
+class CheckpointError(PlopError):
+    """A checkpoint cannot be loaded."""
+
+
+class CheckpointFormatError(CheckpointError):
+    """The checkpoint has an unknown format version or unexpected content."""
+
+
+class CheckpointCorruptError(CheckpointError):
+    """The checkpoint file is truncated or not a checkpoint at all."""
+
+
+class UnsafeCheckpointError(CheckpointError):
+    """The checkpoint holds objects that would need code execution to load."""
+
+
+class ConfigMismatchError(CheckpointError):
+    """The checkpoint's weights do not fit the configuration it carries (or the one asked for)."""
+
+
+class ExportError(PlopError):
+    """An export stage failed."""
+
+
+class ParityError(ExportError):
+    """The exported model disagrees with the source model beyond tolerance."""
+
+
+class AccuracyGateError(ExportError):
+    """The exported model loses more accuracy than allowed."""
