@@ -21,7 +21,7 @@ Frame index F-1 is the current time, F-2 is 0.1 s earlier, and so on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -85,55 +85,73 @@ def check_sweep(lidar: np.ndarray) -> np.ndarray:
     return pts.astype(np.float64, copy=False)
 
 
+def valid_boxes(box: np.ndarray) -> np.ndarray:
+    """(M,) bool: the box [x, y, yaw, length, width] is finite, has positive size and a sane position.
+
+    The same rule decides which detections reach the BEV and the track histories.
+    """
+    box = np.asarray(box, np.float64).reshape(-1, 5)
+    return np.isfinite(box).all(axis=1) & (box[:, 3] > 0) & (box[:, 4] > 0) & (np.abs(box[:, :2]) < 1e4).all(axis=1)
+
+
+def _cell_index(x: np.ndarray, y: np.ndarray, x0: float, y0: float, cell: float, nx: int, ny: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Flat cell index ix * ny + iy (int64) of points and the mask of those inside the nx x ny grid."""
+    ix = np.floor((x - x0) / cell)
+    iy = np.floor((y - y0) / cell)
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    return (ix * ny + iy)[inside].astype(np.int64), inside
+
+
 def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -> tuple[FrameCells, SweepStats]:
     """Reduce one sweep and its detections (both in the frame's own ego frame) to capture cells.
 
     Non-finite points are dropped and counted, ground points (z below config.lidar_ground_z) and
     points outside the capture area are dropped and counted. An empty sweep is valid.
-    Detections with a non-finite or non-positive box are skipped and counted.
+    Detections with a non-finite or non-positive box are skipped and counted. Cells come out in
+    increasing flat index (ix * ny + iy over the capture grid).
     """
     pts = check_sweep(lidar)
     stats = SweepStats(points_in=len(pts))
     finite = np.isfinite(pts[:, :3]).all(axis=1)
     stats.non_finite = int(len(pts) - finite.sum())
-    pts = pts[finite]
-    above = pts[:, 2] >= config.lidar_ground_z
-    stats.ground = int(len(pts) - above.sum())
+    above = finite & (pts[:, 2] >= config.lidar_ground_z)
+    stats.ground = int(finite.sum() - above.sum())
     pts = pts[above]
 
     box = np.asarray(detections.box, np.float64).reshape(-1, 5)
-    ok = np.isfinite(box).all(axis=1) & (box[:, 3] > 0) & (box[:, 4] > 0) & (np.abs(box[:, :2]) < 1e4).all(axis=1)
+    ok = valid_boxes(box)
     stats.detections_invalid = int(len(box) - ok.sum())
     corners = box_points(box[ok]).reshape(-1, 2)  # (M*5, 2)
-    det_cls = np.repeat(np.asarray(detections.cls)[ok] + 1, 5)
-    det_state = np.repeat(np.asarray(detections.state)[ok] + 1, 5)
+    det_cls = np.repeat(np.asarray(detections.cls, np.int64)[ok] + 1, 5)  # (M*5,)
+    det_state = np.repeat(np.asarray(detections.state, np.int64)[ok] + 1, 5)
 
     x0, y0, nx, ny = _capture_grid(config)
-    xy = np.concatenate([pts[:, :2], corners], axis=0)  # (P, 2)
-    is_lidar = np.zeros(len(xy), bool)
-    is_lidar[: len(pts)] = True
-    code_cls = np.concatenate([np.zeros(len(pts), np.int64), det_cls])
-    code_state = np.concatenate([np.zeros(len(pts), np.int64), det_state])
-
-    ix = np.floor((xy[:, 0] - x0) / config.bev_cell)
-    iy = np.floor((xy[:, 1] - y0) / config.bev_cell)
-    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-    stats.out_of_range = int((~inside[: len(pts)]).sum())
-    if not inside.any():
+    c = config.bev_cell
+    # A dense bincount over the capture grid (a few thousand cells) is linear in the points,
+    # where np.unique would sort them.
+    lid_flat, lid_in = _cell_index(pts[:, 0], pts[:, 1], x0, y0, c, nx, ny)
+    box_flat, box_in = _cell_index(corners[:, 0], corners[:, 1], x0, y0, c, nx, ny)
+    stats.out_of_range = int(len(pts) - lid_in.sum())
+    size = nx * ny
+    flat = np.concatenate([lid_flat, box_flat])
+    px = np.concatenate([pts[lid_in, 0], corners[box_in, 0]])
+    py = np.concatenate([pts[lid_in, 1], corners[box_in, 1]])
+    n = np.bincount(flat, minlength=size)
+    occupied = np.flatnonzero(n)
+    if len(occupied) == 0:
         return FrameCells.empty(), stats
-    flat = (ix[inside] * ny + iy[inside]).astype(np.int64)
-    xy, is_lidar, code_cls, code_state = xy[inside], is_lidar[inside], code_cls[inside], code_state[inside]
-    cells, inverse = np.unique(flat, return_inverse=True)
-    m = len(cells)
-    n = np.bincount(inverse, minlength=m).astype(np.float64)
-    sx = np.bincount(inverse, weights=xy[:, 0], minlength=m)
-    sy = np.bincount(inverse, weights=xy[:, 1], minlength=m)
-    lid = np.bincount(inverse, weights=is_lidar.astype(np.float64), minlength=m)
-    cls = np.zeros(m, np.int64)
-    st = np.zeros(m, np.int64)
-    np.maximum.at(cls, inverse, code_cls)
-    np.maximum.at(st, inverse, code_state)
-    return FrameCells(sx / n, sy / n, n, lid, cls.astype(np.int8), st.astype(np.int8)), stats
+    sx = np.bincount(flat, weights=px, minlength=size)
+    sy = np.bincount(flat, weights=py, minlength=size)
+    lid = np.bincount(lid_flat, minlength=size)
+    cls = np.zeros(size, np.int64)
+    st = np.zeros(size, np.int64)
+    np.maximum.at(cls, box_flat, det_cls[box_in])
+    np.maximum.at(st, box_flat, det_state[box_in])
+    w = n[occupied].astype(np.float64)
+    cells = FrameCells(sx[occupied] / w, sy[occupied] / w, w, lid[occupied].astype(np.float64),
+                       cls[occupied].astype(np.int8), st[occupied].astype(np.int8))
+    return cells, stats
 
 
 def transform_cells(cells: FrameCells, pose_from: np.ndarray, pose_to: np.ndarray) -> FrameCells:
@@ -152,42 +170,37 @@ def render_frame(cells: FrameCells, config: PLOPConfig, out: np.ndarray) -> None
         return
     nx, ny = config.bev_size
     x0, y0, c = config.bev_x_range[0], config.bev_y_range[0], config.bev_cell
-    ix = np.floor((cells.x - x0) / c)
-    iy = np.floor((cells.y - y0) / c)
-    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
-    if not inside.any():
+    flat, inside = _cell_index(cells.x, cells.y, x0, y0, c, nx, ny)
+    if len(flat) == 0:
         return
-    flat = (ix[inside] * ny + iy[inside]).astype(np.int64)
     n = cells.n[inside]
     size = nx * ny
     w = np.bincount(flat, weights=n, minlength=size)
     sx = np.bincount(flat, weights=n * cells.x[inside], minlength=size)
     sy = np.bincount(flat, weights=n * cells.y[inside], minlength=size)
     lid = np.bincount(flat, weights=cells.lidar[inside], minlength=size)
-    cls = np.zeros(size, np.int64)
-    st = np.zeros(size, np.int64)
-    np.maximum.at(cls, flat, cells.cls[inside].astype(np.int64))
-    np.maximum.at(st, flat, cells.state[inside].astype(np.int64))
-    occ = w > 0
-    centre_x = x0 + (np.arange(size) // ny + 0.5) * c
-    centre_y = y0 + (np.arange(size) % ny + 0.5) * c
-    dx = np.zeros(size)
-    dy = np.zeros(size)
-    dx[occ] = (sx[occ] / w[occ] - centre_x[occ]) / c
-    dy[occ] = (sy[occ] / w[occ] - centre_y[occ]) / c
-    out[0] = dx.reshape(nx, ny)
-    out[1] = dy.reshape(nx, ny)
-    out[2] = st.reshape(nx, ny)
-    out[3] = cls.reshape(nx, ny)
-    out[4] = np.log1p(lid).reshape(nx, ny)
+    occ = np.flatnonzero(w)
+    ix, iy = occ // ny, occ % ny
+    out[0, ix, iy] = (sx[occ] / w[occ] - (x0 + (ix + 0.5) * c)) / c
+    out[1, ix, iy] = (sy[occ] / w[occ] - (y0 + (iy + 0.5) * c)) / c
+    out[4, ix, iy] = np.log1p(lid[occ])
+    # Codes are 0 for pure lidar cells, so only vehicle cells need the (slow) unbuffered maximum.
+    cls, state = cells.cls[inside], cells.state[inside]
+    coded = np.flatnonzero((cls > 0) | (state > 0))
+    if len(coded):
+        codes = np.zeros((2, size), np.int64)
+        np.maximum.at(codes[0], flat[coded], state[coded].astype(np.int64))
+        np.maximum.at(codes[1], flat[coded], cls[coded].astype(np.int64))
+        out[2:4] = codes.reshape(2, nx, ny)
 
 
 def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_pose: np.ndarray,
                  config: PLOPConfig, out: np.ndarray | None = None) -> np.ndarray:
-    """The model's BEV (5, F, X, Y) from the last F frames' cells, oldest first.
+    """The model's BEV (5, F, X, Y) float32 from the last F frames' cells, oldest first.
 
     history: F entries, each (cells, world pose of that frame) or None for a missing frame (left
-    empty). The last entry is the current frame. ``out`` is reused when given.
+    empty). The last entry is the current frame. ``out`` (5, F, X, Y) float32 C-contiguous is
+    reused when given.
     """
     f = config.bev_frames
     if len(history) != f:
@@ -196,14 +209,13 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     if out is None:
         out = np.zeros((5, f, nx, ny), np.float32)
     else:
+        if out.shape != (5, f, nx, ny) or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise InputError(f"BEV out buffer must be C-contiguous float32 {(5, f, nx, ny)}, got {out.dtype} {out.shape}")
         out.fill(0.0)
-    plane = np.zeros((5, nx, ny), np.float64)
+    current_pose = np.asarray(current_pose, np.float64)
+    # Frame by frame: per-frame temporaries stay small (a few thousand cells), where one pass over
+    # every frame's cells would allocate (and page-fault) megabyte-sized arrays each tick.
     for k, entry in enumerate(history):
-        if entry is None:
-            continue
-        cells, pose = entry
-        moved = transform_cells(cells, pose, current_pose)
-        plane.fill(0.0)
-        render_frame(moved, config, plane)
-        out[:, k] = plane
+        if entry is not None:
+            render_frame(transform_cells(entry[0], entry[1], current_pose), config, out[:, k])
     return out

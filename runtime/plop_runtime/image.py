@@ -1,0 +1,111 @@
+"""Camera preprocessing, the one implementation training and the vehicle share.
+
+``resize_image`` turns a camera frame of any size into the model's (H, W) RGB uint8 image (what
+sample shards store); ``normalise_image`` turns that into the float32 (3, H, W) model input,
+(x / 255 - mean) / std per RGB channel. Segmentation labels are resized with nearest neighbour
+by ``resize_labels`` so class ids never blend.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .config import PLOPConfig
+from .errors import InputError
+
+COLOR_ORDERS = ("rgb", "bgr")
+
+
+def check_image(image: np.ndarray) -> np.ndarray:
+    """Validate a camera frame: uint8 (H, W, 3) with H, W >= 2. Returns it as an ndarray."""
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        raise InputError(f"camera image must be uint8 (H, W, 3), got dtype {img.dtype} shape {img.shape}; "
+                         "convert it with np.clip(x, 0, 255).astype(np.uint8)")
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"camera image must have shape (H, W, 3), got dtype {img.dtype} shape {img.shape}")
+    if img.shape[0] < 2 or img.shape[1] < 2:
+        raise InputError(f"camera image must be at least 2x2 pixels, got dtype {img.dtype} shape {img.shape}")
+    return img
+
+
+def resize_image(image: np.ndarray, config: PLOPConfig, color: str = "rgb") -> np.ndarray:
+    """Camera frame uint8 (h, w, 3) in ``color`` order -> RGB uint8 (H, W, 3) at config.image_size.
+
+    Shrinking uses pixel-area averaging (no aliasing, see :func:`_shrink`), enlarging bilinear
+    interpolation. The result is a new C-contiguous array, never a view of the input.
+    """
+    if color not in COLOR_ORDERS:
+        raise InputError(f"image colour order must be one of {COLOR_ORDERS}, got {color!r}")
+    img = check_image(image)
+    h, w = config.image_size
+    if img.shape[:2] == (h, w):
+        out = np.array(img, order="C")
+    elif img.shape[0] >= h and img.shape[1] >= w:
+        out = _shrink(np.ascontiguousarray(img), h, w)
+    else:
+        out = cv2.resize(np.ascontiguousarray(img), (w, h), interpolation=cv2.INTER_LINEAR)
+    if color == "bgr":
+        # Swapping after the resize touches H*W pixels, not the full camera frame.
+        out = cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+    return out  # (H, W, 3)
+
+
+def _shrink(img: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Area-average (h0, w0, 3) down to (h, w, 3).
+
+    OpenCV's area resize has a fast path for an exact integer ratio (about 3x faster than its
+    general path: 1600x900 -> 400x224 takes ~4 ms the general way). When the frame divides by
+    an integer k leaving less than 2x to go on each axis (1600x900: k = 4 -> 400x225), the k x k
+    average is done that way and the small remainder bilinearly; otherwise the general path.
+    """
+    h0, w0 = img.shape[:2]
+    k = min(h0 // h, w0 // w)
+    if k >= 2 and h0 % k == 0 and w0 % k == 0 and h0 // k < 2 * h and w0 // k < 2 * w:
+        img = cv2.resize(img, (w0 // k, h0 // k), interpolation=cv2.INTER_AREA)
+        if img.shape[:2] == (h, w):
+            return img
+        return cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def normalise_image(resized: np.ndarray, config: PLOPConfig, out: np.ndarray | None = None) -> np.ndarray:
+    """RGB uint8 (H, W, 3) at config.image_size -> float32 (3, H, W), (x / 255 - mean) / std.
+
+    ``out`` (3, H, W) float32 is written in place when given (the streaming runtime reuses one).
+    """
+    img = check_image(resized)
+    h, w = config.image_size
+    if img.shape[:2] != (h, w):
+        raise InputError(f"normalise_image expects the resized image {(h, w, 3)}, got {img.shape}; call resize_image first")
+    if out is None:
+        out = np.empty((3, h, w), np.float32)
+    elif out.shape != (3, h, w) or out.dtype != np.float32:
+        raise InputError(f"out buffer must be float32 {(3, h, w)}, got {out.dtype} {out.shape}")
+    std = np.asarray(config.image_std, np.float32)
+    scale = (1.0 / (255.0 * std)).reshape(3, 1, 1)  # (3, 1, 1)
+    bias = (np.asarray(config.image_mean, np.float32) / std).reshape(3, 1, 1)
+    np.multiply(img.transpose(2, 0, 1), scale, out=out)  # (3, H, W)
+    out -= bias
+    return out
+
+
+def preprocess_image(image: np.ndarray, config: PLOPConfig, color: str = "rgb",
+                     out: np.ndarray | None = None) -> np.ndarray:
+    """Camera frame of any size -> model input float32 (3, H, W): normalise(resize(image))."""
+    return normalise_image(resize_image(image, config, color), config, out)
+
+
+def resize_labels(labels: np.ndarray, config: PLOPConfig) -> np.ndarray:
+    """Segmentation class ids uint8 (h, w) -> uint8 (H, W) at config.image_size, nearest neighbour."""
+    seg = np.asarray(labels)
+    if seg.ndim != 2 or seg.dtype.kind not in "iu" or seg.shape[0] < 1 or seg.shape[1] < 1:
+        raise InputError(f"segmentation labels must be integer (H, W), got dtype {seg.dtype} shape {seg.shape}")
+    if seg.size and (seg.min() < 0 or seg.max() > 255):
+        raise InputError(f"segmentation labels must be class ids in 0..255, got {seg.min()}..{seg.max()}")
+    h, w = config.image_size
+    seg = np.ascontiguousarray(seg, np.uint8)
+    if seg.shape == (h, w):
+        return seg.copy()
+    return cv2.resize(seg, (w, h), interpolation=cv2.INTER_NEAREST)  # (H, W)

@@ -1,0 +1,345 @@
+"""Sample shards on disk: what training and export calibration read, numpy only, memory-mappable.
+
+Layout under a dataset directory::
+
+    samples/<H>x<W>/config.json                 the PLOPConfig the samples were built with
+    samples/<H>x<W>/<split>/shard_00000/<field>.npy
+    samples/<H>x<W>/<split>/shard_00000/shard.json  {"count": S, "fields": [...], "dtypes": {...}, "shapes": {...}}
+
+Fields per sample (S samples per shard, at most :data:`SHARD_SIZE`), see :func:`sample_fields`:
+image uint8 (H, W, 3) RGB as :func:`plop_runtime.image.resize_image` returns it; bev float32
+(5, F, X, Y); ego_past float32 (P, 2); command int64; nbr_past float32 (N, Pn, 2); nbr_mask
+float32 (N,); ego_future float32 (T, 2) in the current ego frame; ego_future_mask float32 (T,);
+nbr_future float32 (N, T, 2) relative to each neighbour's current position, current ego-frame
+axes; nbr_future_mask float32 (N, T); nbr_track_id int64 (N,) the neighbours' track ids (-1 for
+empty rows); seg uint8 (H, W) class ids (0 where none); has_seg bool;
+scene int32 (index into the split's scene list in dataset.json); frame int32 (frame index in the
+scene's drive log). N = config.max_neighbours, rows beyond the present neighbours are zero with
+mask 0.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .config import PLOPConfig
+from .errors import ConfigError, DataError
+from .image import normalise_image
+from .spec import INPUT_NAMES
+
+SHARD_SIZE = 256
+# Fields a writer may be given without: filled with this value (sample sets made without track ids).
+FIELD_DEFAULTS = {"nbr_track_id": -1}
+SPLITS = ("train", "val", "test")
+BUILD_HINT = "run `plop-data build --data DIR --config X`"
+
+
+def sample_key(image_size: tuple[int, int] | str) -> str:
+    """Folder name of a sample set: the image size as "HxW"."""
+    if isinstance(image_size, str):
+        return image_size
+    h, w = image_size
+    return f"{int(h)}x{int(w)}"
+
+
+def sample_fields(config: PLOPConfig) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Field name -> (dtype, per-sample shape)."""
+    h, w = config.image_size
+    n, t = config.max_neighbours, config.horizon
+    return {
+        "image": ("uint8", (h, w, 3)),
+        "bev": ("float32", config.bev_shape),
+        "ego_past": ("float32", (config.ego_past, 2)),
+        "command": ("int64", ()),
+        "nbr_past": ("float32", (n, config.nbr_past, 2)),
+        "nbr_mask": ("float32", (n,)),
+        "ego_future": ("float32", (t, 2)),
+        "ego_future_mask": ("float32", (t,)),
+        "nbr_future": ("float32", (n, t, 2)),
+        "nbr_future_mask": ("float32", (n, t)),
+        "nbr_track_id": ("int64", (n,)),
+        "seg": ("uint8", (h, w)),
+        "has_seg": ("bool", ()),
+        "scene": ("int32", ()),
+        "frame": ("int32", ()),
+    }
+
+
+def check_names(names: list[str] | tuple[str, ...] | None, known, what: str) -> list[str]:
+    """``names`` as a list (all of ``known`` when None); DataError naming any unknown one."""
+    if names is None:
+        return list(known)
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise DataError(f"unknown {what} names {unknown}; known: {list(known)}")
+    return list(names)
+
+
+def samples_root(dataset: str | Path, image_size: tuple[int, int] | str) -> Path:
+    return Path(dataset) / "samples" / sample_key(image_size)
+
+
+class SampleWriter:
+    """Writes one split of one sample set, shard by shard, straight into memory-mapped files.
+
+    The split is written to ``<split>.partial`` and moved into place by :meth:`close`, so a
+    crashed build never leaves a split that looks complete. Use as a context manager.
+    """
+
+    def __init__(self, dataset: str | Path, split: str, config: PLOPConfig, shard_size: int = SHARD_SIZE) -> None:
+        if split not in SPLITS:
+            raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
+        if shard_size < 1:
+            raise ConfigError(f"shard_size must be >= 1, got {shard_size}")
+        self.root = samples_root(dataset, config.image_size)
+        self.final = self.root / split
+        self.folder = self.root / f"{split}.partial"
+        if self.folder.exists():
+            shutil.rmtree(self.folder)
+        self.folder.mkdir(parents=True)
+        self.config = config
+        self.fields = sample_fields(config)
+        self.shard_size = shard_size
+        self.count = 0
+        self.nbytes = 0
+        self._shard: dict[str, np.ndarray] | None = None
+        self._in_shard = 0
+        self._shards = 0
+
+    def add(self, sample: dict[str, np.ndarray]) -> None:
+        """Append one sample: every field of :func:`sample_fields`, per-sample shapes."""
+        missing = sorted(set(self.fields) - set(sample) - set(FIELD_DEFAULTS))
+        if missing:
+            raise DataError(f"sample lacks fields {missing}")
+        values = {}
+        for name, (dtype, shape) in self.fields.items():
+            value = np.asarray(sample[name]) if name in sample else np.full(shape, FIELD_DEFAULTS[name])
+            if value.shape != shape:
+                raise DataError(f"sample field {name!r} has shape {value.shape}, expected {shape}")
+            if not np.can_cast(value.dtype, dtype, "same_kind"):
+                raise DataError(f"sample field {name!r} has dtype {value.dtype}, expected {dtype}")
+            values[name] = value
+        if self._shard is None:
+            self._open_shard()
+        for name, value in values.items():
+            self._shard[name][self._in_shard] = value
+        self._in_shard += 1
+        self.count += 1
+        if self._in_shard == self.shard_size:
+            self._close_shard()
+
+    def _shard_dir(self, index: int) -> Path:
+        return self.folder / f"shard_{index:05d}"
+
+    def _open_shard(self) -> None:
+        folder = self._shard_dir(self._shards)
+        folder.mkdir()
+        self._shard = {name: np.lib.format.open_memmap(folder / f"{name}.npy", mode="w+", dtype=dtype,
+                                                       shape=(self.shard_size,) + shape)
+                       for name, (dtype, shape) in self.fields.items()}
+        self._in_shard = 0
+
+    def _close_shard(self) -> None:
+        folder = self._shard_dir(self._shards)
+        count = self._in_shard
+        for name in list(self._shard):
+            arr = self._shard.pop(name)
+            arr.flush()
+            if count < self.shard_size:
+                # The last shard is short: rewrite it at its true length (after unmapping it).
+                data = np.array(arr[:count])
+                del arr
+                np.save(folder / f"{name}.npy", data)
+        self._shard = None
+        meta = {"count": count, "fields": list(self.fields),
+                "dtypes": {name: dtype for name, (dtype, _) in self.fields.items()},
+                "shapes": {name: [count, *shape] for name, (_, shape) in self.fields.items()}}
+        (folder / "shard.json").write_text(json.dumps(meta, indent=1) + "\n")
+        self.nbytes += sum(p.stat().st_size for p in folder.iterdir())
+        self._shards += 1
+
+    def close(self) -> Path:
+        """Finish the last shard and move the split into place; returns the split folder."""
+        if self._shard is not None:
+            self._close_shard()
+        if self.final.exists():
+            shutil.rmtree(self.final)
+        self.folder.rename(self.final)
+        self.config.save(self.root / "config.json")
+        return self.final
+
+    def __enter__(self) -> "SampleWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._shard = None
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _available_keys(dataset: Path) -> list[str]:
+    root = dataset / "samples"
+    return sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+
+
+class SampleReader:
+    """Read access to one split of one sample set. Arrays are memory-mapped, opened lazily.
+
+    image_size: (H, W) or "HxW" of the sample set; None takes the only one present. Indexing
+    gives a dict of per-sample arrays (read-only memmap views); :meth:`model_inputs` the batched
+    feeds a model or engine takes. Safe to hand to DataLoader workers: each reopens the files.
+    """
+
+    def __init__(self, dataset: str | Path, split: str, image_size: tuple[int, int] | str | None = None) -> None:
+        self.dataset = Path(dataset)
+        if split not in SPLITS:
+            raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
+        self.split = split
+        keys = _available_keys(self.dataset)
+        if image_size is None:
+            if len(keys) != 1:
+                found = f"found {keys}; pass image_size" if keys else "found none"
+                raise DataError(f"{self.dataset}: need exactly one sample set under samples/, {found}; "
+                                f"to build one, {BUILD_HINT}")
+            key = keys[0]
+        else:
+            key = sample_key(image_size)
+        self.key = key
+        root = self.dataset / "samples" / key
+        if not (root / "config.json").is_file():
+            raise DataError(f"{self.dataset}: no samples for image size {key} (have {keys or 'none'}); {BUILD_HINT}")
+        self.config = PLOPConfig.load(root / "config.json")
+        self.fields = sample_fields(self.config)
+        self.folder = root / split
+        if not self.folder.is_dir():
+            raise DataError(f"{self.folder}: split {split!r} is missing (a build did not finish?); {BUILD_HINT}")
+        self._shard_dirs = sorted(p for p in self.folder.iterdir() if p.is_dir() and p.name.startswith("shard_"))
+        counts = [self._check_meta(d) for d in self._shard_dirs]
+        self._offsets = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        self._arrays: list[dict[str, np.ndarray]] | None = None
+
+    def _check_meta(self, folder: Path) -> int:
+        meta_path = folder / "shard.json"
+        if not meta_path.is_file():
+            raise DataError(f"{folder}: shard.json is missing (partial shard); {BUILD_HINT}")
+        try:
+            meta = json.loads(meta_path.read_text())
+            count = int(meta["count"])
+            dtypes, shapes = meta["dtypes"], meta["shapes"]
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"{meta_path}: malformed shard.json ({exc}); {BUILD_HINT}") from None
+        problems = []
+        for name, (dtype, shape) in self.fields.items():
+            expected = [count, *shape]
+            if name not in dtypes or name not in shapes:
+                problems.append(f"field {name!r} missing")
+            elif dtypes[name] != dtype or list(shapes[name]) != expected:
+                problems.append(f"{name}: {dtypes[name]} {shapes[name]}, expected {dtype} {expected}")
+        if problems:
+            raise DataError(f"{meta_path} disagrees with the sample format of config {self.config.name!r}: "
+                            f"{'; '.join(problems)}; {BUILD_HINT}")
+        return count
+
+    def _open(self) -> list[dict[str, np.ndarray]]:
+        if self._arrays is None:
+            arrays = []
+            for folder, count in zip(self._shard_dirs, np.diff(self._offsets)):
+                shard = {}
+                for name, (dtype, shape) in self.fields.items():
+                    path = folder / f"{name}.npy"
+                    if not path.is_file():
+                        raise DataError(f"{path} is missing; {BUILD_HINT}")
+                    try:
+                        arr = np.load(path, mmap_mode="r")
+                    except ValueError as exc:
+                        raise DataError(f"{path}: not a readable .npy ({exc}); {BUILD_HINT}") from None
+                    if arr.dtype != np.dtype(dtype) or arr.shape != (count, *shape):
+                        raise DataError(f"{path}: {arr.dtype} {arr.shape} disagrees with shard.json "
+                                        f"({dtype} {(int(count), *shape)}); {BUILD_HINT}")
+                    shard[name] = arr
+                arrays.append(shard)
+            self._arrays = arrays
+        return self._arrays
+
+    def __getstate__(self) -> dict:
+        # Memmaps would pickle as full copies; workers reopen the files instead.
+        state = dict(self.__dict__)
+        state["_arrays"] = None
+        return state
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def _locate(self, i: int) -> tuple[int, int]:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"sample {i} out of range for {n} samples in {self.folder}")
+        i %= n
+        shard = int(np.searchsorted(self._offsets, i, side="right") - 1)
+        return shard, i - int(self._offsets[shard])
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        shard, j = self._locate(int(i))
+        return {name: arr[j] for name, arr in self._open()[shard].items()}
+
+    def batch(self, start: int, stop: int, names: list[str] | tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Samples start..stop-1 stacked per field (copies), for the given field names (default all)."""
+        names = check_names(names, self.fields, "field")
+        stop = min(stop, len(self))
+        parts: dict[str, list[np.ndarray]] = {name: [] for name in names}
+        shards = self._open()
+        i = start
+        while i < stop:
+            shard, j = self._locate(i)
+            take = min(stop - i, int(self._offsets[shard + 1]) - i)
+            for name in names:
+                parts[name].append(shards[shard][name][j: j + take])
+            i += take
+        return {name: np.concatenate(p) if p else np.zeros((0, *self.fields[name][1]), self.fields[name][0])
+                for name, p in parts.items()}
+
+    def iter_batches(self, batch_size: int, names: list[str] | tuple[str, ...] | None = None
+                     ) -> Iterator[dict[str, np.ndarray]]:
+        """Consecutive batches of stored fields (B, ...) in sample order; the last may be short."""
+        if batch_size < 1:
+            raise DataError(f"batch_size must be >= 1, got {batch_size}")
+        for start in range(0, len(self), batch_size):
+            yield self.batch(start, start + batch_size, names)
+
+    def feeds(self, batch: dict[str, np.ndarray], names: list[str] | tuple[str, ...] | None = None
+              ) -> dict[str, np.ndarray]:
+        """Model feeds named as spec.INPUTS from a batch of stored fields (B, ...)."""
+        names = check_names(names, INPUT_NAMES, "input")
+        out = {}
+        for name in names:
+            if name == "image":
+                images = batch["image"]  # (B, H, W, 3) uint8
+                out["image"] = np.empty((len(images), 3) + self.config.image_size, np.float32)  # (B, 3, H, W)
+                for b, img in enumerate(images):
+                    normalise_image(img, self.config, out=out["image"][b])
+            elif name == "command":
+                out[name] = np.asarray(batch[name], np.int64)
+            else:
+                out[name] = np.asarray(batch[name], np.float32)
+        return out
+
+    def model_inputs(self, i: int, names: list[str] | tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Batched (1, ...) feeds of sample i named as spec.INPUTS (image normalised)."""
+        shard, j = self._locate(int(i))
+        start = int(self._offsets[shard]) + j
+        return self.feeds(self.batch(start, start + 1), names)
+
+    def iter_feeds(self, batch_size: int, names: list[str] | tuple[str, ...] | None = None
+                   ) -> Iterator[dict[str, np.ndarray]]:
+        """Consecutive batches of model feeds (calibration data for quantisation)."""
+        wanted = check_names(names, INPUT_NAMES, "input")
+        for batch in self.iter_batches(batch_size, [n for n in wanted if n in self.fields]):
+            yield self.feeds(batch, wanted)
+

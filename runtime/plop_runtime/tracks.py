@@ -1,0 +1,173 @@
+"""Track histories and their encodings, the one implementation training and the vehicle share.
+
+Frames are placed on an integer *tick* grid (one tick = config.dt): a frame arriving k*dt after
+the previous one (rounded, at least 1) is k ticks later, so a lost frame leaves a hole instead of
+squeezing the history. Windows are always the last L ticks ending at the current tick:
+
+- ego past: (P, 2) ego positions at ticks tc-P+1 .. tc, in the current ego frame (last row 0, 0);
+- neighbour past: (Pn, 2) per selected track id, box centres at ticks tc-Pn+1 .. tc, in the current
+  ego frame; the last row is the neighbour's current position.
+
+A step with no observation is filled as config.gap_fill says ("linear": interpolated between the
+nearest known steps; "hold": the last known value) and, before a track's first sighting in the
+window, holds its earliest known value. Filled steps at or after the first frame the caller has
+seen are counted as gaps; steps before it are warm-up (flagged separately, not counted).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .bev import valid_boxes
+from .config import PLOPConfig
+from .frames import Detections
+from .geometry import ego_to_world, world_to_ego
+
+
+def next_tick(tick: int, previous_time: float, time: float, dt: float) -> int:
+    """Tick of a frame at ``time`` following one at ``previous_time`` with tick ``tick``.
+
+    The gap is rounded to whole ticks locally (not from the first frame), so a slowly drifting
+    clock never skips a tick, and frames closer than dt / 2 still advance by one.
+    """
+    return tick + max(1, int(round((time - previous_time) / dt)))
+
+
+def clean_detections(detections: Detections) -> tuple[Detections, int, int]:
+    """Keep detections with a valid box and the first of each repeated track id (input order kept).
+
+    Returns (kept, number invalid, number of duplicate ids dropped). The BEV and the track
+    histories both read the kept set, so a doubled detection is not drawn twice either.
+    """
+    ok = np.flatnonzero(valid_boxes(detections.box))
+    ids = np.asarray(detections.track_id, np.int64)[ok]
+    _, first = np.unique(ids, return_index=True)
+    keep = ok[np.sort(first)]
+    invalid = len(detections) - len(ok)
+    duplicates = len(ok) - len(keep)
+    if invalid == 0 and duplicates == 0:
+        return detections, 0, 0
+    return detections.select(keep), invalid, duplicates
+
+
+@dataclass(frozen=True)
+class TrackFrame:
+    """One frame's (cleaned) detections as track samples, sorted by track id. Arrays (M,) / (M, 2)."""
+
+    tick: int
+    track_id: np.ndarray  # int64, unique, ascending
+    world: np.ndarray  # box centres, world frame, m
+    local: np.ndarray  # box centres, this frame's ego frame, m
+    cls: np.ndarray  # int64 index into AGENT_CLASSES
+
+    @staticmethod
+    def from_detections(detections: Detections, pose: np.ndarray, tick: int) -> "TrackFrame":
+        """``detections`` must be cleaned (unique ids, valid boxes): see :func:`clean_detections`."""
+        ids = np.asarray(detections.track_id, np.int64)
+        order = np.argsort(ids, kind="stable")
+        local = np.asarray(detections.box, np.float64).reshape(-1, 5)[order, :2]  # (M, 2)
+        return TrackFrame(int(tick), ids[order], ego_to_world(local, pose).reshape(-1, 2), local,
+                          np.asarray(detections.cls, np.int64)[order])
+
+    def lookup(self, track_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World centres (n, 2) of ``track_ids`` in this frame (0 where absent) and found (n,) bool."""
+        ids = np.asarray(track_ids, np.int64)
+        xy = np.zeros((len(ids), 2))
+        if len(self.track_id) == 0:
+            return xy, np.zeros(len(ids), bool)
+        pos = np.minimum(np.searchsorted(self.track_id, ids), len(self.track_id) - 1)
+        found = self.track_id[pos] == ids
+        xy[found] = self.world[pos[found]]
+        return xy, found
+
+
+def fill_gaps(values: np.ndarray, known: np.ndarray, mode: str) -> np.ndarray:
+    """Fill unknown steps of tracks (n, L, 2) in place and return them; ``known`` (n, L) bool.
+
+    "linear": interpolate between the nearest known steps before and after; "hold": the last
+    known step. Before the first known step both hold the earliest known value, after the last
+    known step both hold it. Rows with no known step are left as they are.
+    """
+    n, length = known.shape
+    if known.all() or n == 0:
+        return values
+    idx = np.arange(length)
+    prev = np.maximum.accumulate(np.where(known, idx, -1), axis=1)  # (n, L) last known at or before
+    nxt = np.minimum.accumulate(np.where(known, idx, length)[:, ::-1], axis=1)[:, ::-1]  # first at or after
+    has_prev, has_next = prev >= 0, nxt < length
+    rows = np.arange(n)[:, None]
+    before = values[rows, np.where(has_prev, prev, np.where(has_next, nxt, idx))]  # (n, L, 2)
+    after = values[rows, np.where(has_next, nxt, np.where(has_prev, prev, idx))]
+    if mode == "linear":
+        inner = has_prev & has_next & (nxt > prev)
+        w = np.where(inner, (idx - prev) / np.where(inner, nxt - prev, 1), np.where(has_prev, 0.0, 1.0))  # (n, L)
+        filled = before + w[..., None] * (after - before)
+    else:
+        filled = np.where(has_prev[..., None], before, after)
+    gap = ~known
+    values[gap] = filled[gap]
+    return values
+
+
+def _window(ticks: np.ndarray, current_tick: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Slots (index into a window of ``length`` ticks ending at current_tick) of ``ticks`` inside it."""
+    slot = np.asarray(ticks, np.int64) - (current_tick - length + 1)
+    inside = (slot >= 0) & (slot < length)
+    return slot, inside
+
+
+def encode_ego_past(ticks: np.ndarray, poses: np.ndarray, current_pose: np.ndarray, current_tick: int,
+                    first_tick: int, config: PLOPConfig) -> tuple[np.ndarray, int]:
+    """Ego past (P, 2) float64 in the current ego frame and the number of gap-filled steps.
+
+    ticks (M,), poses (M, 3) world [x, y, yaw]: the recorded frames (those outside the last P
+    ticks are ignored), one of them the current frame at current_tick with pose current_pose.
+    """
+    p = config.ego_past
+    slot, inside = _window(ticks, current_tick, p)
+    xy = np.zeros((1, p, 2))
+    known = np.zeros((1, p), bool)
+    xy[0, slot[inside]] = np.asarray(poses, np.float64)[inside, :2]
+    known[0, slot[inside]] = True
+    gaps = _count_gaps(known, current_tick, first_tick)
+    fill_gaps(xy, known, config.gap_fill)
+    return world_to_ego(xy[0], current_pose), gaps  # (P, 2)
+
+
+def select_neighbours(current: TrackFrame, max_neighbours: int) -> tuple[np.ndarray, int]:
+    """Indices into ``current`` of the max_neighbours vehicles nearest the ego (ties by track id).
+
+    Returns (index (n,), number dropped). Every detection class is a vehicle (AGENT_CLASSES).
+    """
+    dist = np.hypot(current.local[:, 0], current.local[:, 1])
+    order = np.lexsort((current.track_id, dist))
+    return order[:max_neighbours], max(0, len(order) - max_neighbours)
+
+
+def encode_nbr_past(frames: list[TrackFrame], track_ids: np.ndarray, current_tick: int, first_tick: int,
+                    current_pose: np.ndarray, config: PLOPConfig) -> tuple[np.ndarray, int]:
+    """Neighbour pasts (n, Pn, 2) float64 in the current ego frame and the number of gap-filled steps.
+
+    frames: the recorded track frames (any order; those outside the last Pn ticks are ignored);
+    each of ``track_ids`` must be present in the frame at current_tick.
+    """
+    pn = config.nbr_past
+    n = len(track_ids)
+    xy = np.zeros((n, pn, 2))
+    known = np.zeros((n, pn), bool)
+    for frame in frames:
+        slot = frame.tick - (current_tick - pn + 1)
+        if 0 <= slot < pn:
+            xy[:, slot], known[:, slot] = frame.lookup(track_ids)
+    gaps = _count_gaps(known, current_tick, first_tick)
+    fill_gaps(xy, known, config.gap_fill)
+    return world_to_ego(xy, current_pose).reshape(n, pn, 2), gaps
+
+
+def _count_gaps(known: np.ndarray, current_tick: int, first_tick: int) -> int:
+    """Unknown steps of a window ending at current_tick, not counting those before first_tick."""
+    length = known.shape[1]
+    ticks = np.arange(current_tick - length + 1, current_tick + 1)
+    return int((~known[:, ticks >= first_tick]).sum())

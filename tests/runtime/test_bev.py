@@ -1,0 +1,137 @@
+"""BEV rasteriser: exact channel values for hand-placed points and boxes, counts, re-expression."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from plop_runtime.bev import frame_cells, render_stack, transform_cells
+from plop_runtime.config import PLOPConfig
+from plop_runtime.errors import InputError
+from plop_runtime.frames import Detections
+
+CFG = PLOPConfig.preset("tiny")
+F = CFG.bev_frames
+X0, Y0 = CFG.bev_x_range[0], CFG.bev_y_range[0]  # -60.5, -10.5
+ORIGIN = np.zeros(3)
+
+
+def cell(x: float, y: float) -> tuple[int, int]:
+    return int(np.floor(x - X0)), int(np.floor(y - Y0))
+
+
+def one_frame(lidar, detections=None, pose=ORIGIN) -> tuple[np.ndarray, object]:
+    cells, stats = frame_cells(np.asarray(lidar, np.float64).reshape(-1, 3), detections or Detections.empty(), CFG)
+    history = [None] * (F - 1) + [(cells, pose)]
+    return render_stack(history, pose, CFG)[:, -1], stats  # (5, X, Y)
+
+
+def test_points_exact_values():
+    bev, stats = one_frame([[10.2, -3.1, 1.0], [10.4, -3.3, 0.5], [-20.0, 5.0, 2.0]])
+    ix, iy = cell(10.2, -3.1)
+    assert (ix, iy) == (70, 7)  # centre (10.0, -3.0)
+    np.testing.assert_allclose(bev[0, ix, iy], 0.3, atol=1e-6)  # mean x 10.3 - 10.0
+    np.testing.assert_allclose(bev[1, ix, iy], -0.2, atol=1e-6)  # mean y -3.2 - (-3.0)
+    np.testing.assert_allclose(bev[4, ix, iy], np.log1p(2), rtol=1e-6)
+    assert bev[2, ix, iy] == 0 and bev[3, ix, iy] == 0
+    jx, jy = cell(-20.0, 5.0)
+    np.testing.assert_allclose(bev[:, jx, jy], [0.0, 0.0, 0.0, 0.0, np.log1p(1)], atol=1e-6)
+    assert np.count_nonzero(bev[4]) == 2
+    assert stats.points_in == 3 and stats.points_kept == 3
+
+
+def test_cell_boundaries():
+    # x = 0.5 is the lower edge of the cell centred on 1.0; just below it belongs to the cell centred on 0.
+    bev, _ = one_frame([[0.5, 0.0, 1.0], [0.49, 3.0, 1.0], [60.49, -10.5, 1.0], [60.5, 0.0, 1.0], [0.0, 10.5, 1.0]])
+    np.testing.assert_allclose(bev[0, 61, 10], -0.5, atol=1e-6)
+    np.testing.assert_allclose(bev[0, 60, 13], 0.49, atol=1e-6)
+    np.testing.assert_allclose(bev[1, 120, 0], -0.5, atol=1e-6)  # last x cell, first y cell
+    # x = 60.5 and y = 10.5 are past the grid's last cells: kept for later frames, absent now.
+    assert np.count_nonzero(bev[4]) == 3
+
+
+def test_boxes_class_state_and_mixing_with_lidar():
+    # A car (class 1 -> code 2), dynamic (state 2 -> code 3), 4.4 x 1.6 m at (20, 0), yaw 0.
+    det = Detections(np.array([5]), np.array([1]), np.array([2]), np.array([[20.0, 0.0, 0.0, 4.4, 1.6]]))
+    bev, _ = one_frame([[22.0, 0.9, 1.0]], det)
+    corner = cell(22.2, 0.8)
+    assert corner == (82, 11)  # centre (22.0, 1.0): the corner and the lidar point share it
+    np.testing.assert_allclose(bev[0, 82, 11], ((22.2 + 22.0) / 2 - 22.0), atol=1e-6)
+    np.testing.assert_allclose(bev[1, 82, 11], ((0.8 + 0.9) / 2 - 1.0), atol=1e-6)
+    assert bev[2, 82, 11] == 3 and bev[3, 82, 11] == 2
+    np.testing.assert_allclose(bev[4, 82, 11], np.log1p(1), rtol=1e-6)  # only lidar is counted
+    for x, y in [(22.2, -0.8), (17.8, -0.8), (17.8, 0.8), (20.0, 0.0)]:
+        i, j = cell(x, y)
+        assert bev[2, i, j] == 3 and bev[3, i, j] == 2 and bev[4, i, j] == 0
+    assert np.count_nonzero(bev[3]) == 5
+    # Two vehicles in one cell: the highest codes win.
+    det2 = Detections(np.array([1, 2]), np.array([0, 2]), np.array([1, 0]),
+                      np.array([[0.0, 0.0, 0.0, 0.1, 0.1], [0.0, 0.0, 0.0, 0.2, 0.2]]))
+    bev2, _ = one_frame(np.zeros((0, 3)), det2)
+    assert bev2[2, 60, 10] == 2 and bev2[3, 60, 10] == 3
+
+
+def test_dropped_points_are_counted():
+    pts = [[1.0, 1.0, 1.0], [np.nan, 1.0, 1.0], [1.0, np.inf, 1.0], [2.0, 2.0, 0.1], [2.0, 2.0, 0.25],
+           [200.0, 0.0, 1.0], [0.0, -50.0, 1.0], [85.0, 0.0, 1.0]]
+    bev, stats = one_frame(pts)
+    assert (stats.points_in, stats.non_finite, stats.ground, stats.out_of_range) == (8, 2, 1, 2)
+    assert stats.points_kept == 3  # (85, 0) is inside the capture margin, outside the grid
+    assert np.count_nonzero(bev[4]) == 2 and np.isfinite(bev).all()
+
+
+def test_invalid_boxes_are_counted():
+    det = Detections(np.array([1, 2, 3]), np.zeros(3, np.int64), np.zeros(3, np.int64),
+                     np.array([[1.0, 1.0, 0.0, 4.0, 2.0], [np.nan, 0, 0, 4, 2], [3.0, 3.0, 0.0, 0.0, 2.0]]))
+    _, stats = frame_cells(np.zeros((0, 3)), det, CFG)
+    assert stats.detections_invalid == 2
+
+
+def test_empty_sweep_is_a_valid_empty_bev():
+    cells, stats = frame_cells(np.zeros((0, 4), np.float32), Detections.empty(), CFG)
+    assert len(cells) == 0 and stats.points_in == 0
+    bev = render_stack([(cells, ORIGIN)] * F, ORIGIN, CFG)
+    assert bev.shape == CFG.bev_shape and bev.dtype == np.float32 and not bev.any()
+
+
+def test_bad_sweep_shape_is_an_error():
+    with pytest.raises(InputError, match=r"shape \(M, 3\) or \(M, 4\)"):
+        frame_cells(np.zeros((5, 2)), Detections.empty(), CFG)
+    with pytest.raises(InputError, match="needs 20 entries"):
+        render_stack([None] * 3, ORIGIN, CFG)
+
+
+def test_past_frame_is_re_expressed_in_the_current_ego_frame():
+    """Ego at the origin sees a point at (10.3, 2.2); it then turns left 90 degrees in place."""
+    cells, _ = frame_cells(np.array([[10.3, 2.2, 1.0]]), Detections.empty(), CFG)
+    now = np.array([0.0, 0.0, np.pi / 2])
+    empty, _ = frame_cells(np.zeros((0, 3)), Detections.empty(), CFG)
+    bev = render_stack([None] * (F - 2) + [(cells, ORIGIN), (empty, now)], now, CFG)
+    # In the new frame the point is at x = 2.2 (ahead), y = -10.3 (right).
+    assert not bev[:, -1].any()
+    assert np.count_nonzero(bev[4, -2]) == 1
+    np.testing.assert_allclose(bev[:, -2, 62, 0], [0.2, -0.3, 0, 0, np.log1p(1)], atol=1e-6)
+    # Translation: the ego drove 5 m forward and 1 m left.
+    moved = np.array([5.0, 1.0, 0.0])
+    bev = render_stack([None] * (F - 2) + [(cells, ORIGIN), None], moved, CFG)
+    np.testing.assert_allclose(bev[:, -2, cell(5.3, 1.2)[0], cell(5.3, 1.2)[1]], [0.3, 0.2, 0, 0, np.log1p(1)], atol=1e-6)
+
+
+def test_cells_outside_the_grid_come_in_when_the_ego_drives_on():
+    # 70 m ahead is outside the 60.5 m grid but inside the 30 m capture margin.
+    cells, stats = frame_cells(np.array([[70.4, 0.0, 1.0]]), Detections.empty(), CFG)
+    assert stats.out_of_range == 0 and len(cells) == 1
+    now = np.array([20.0, 0.0, 0.0])
+    moved = transform_cells(cells, ORIGIN, now)
+    np.testing.assert_allclose([moved.x[0], moved.y[0]], [50.4, 0.0])
+    bev = render_stack([None] * (F - 1) + [(cells, ORIGIN)], now, CFG)
+    np.testing.assert_allclose(bev[0, -1, 110, 10], 0.4, atol=1e-6)
+
+
+def test_out_buffer_is_reused():
+    cells, _ = frame_cells(np.array([[1.0, 1.0, 1.0]]), Detections.empty(), CFG)
+    out = np.full(CFG.bev_shape, 7.0, np.float32)
+    res = render_stack([None] * (F - 1) + [(cells, ORIGIN)], ORIGIN, CFG, out=out)
+    assert res is out and np.count_nonzero(out[4]) == 1
+    with pytest.raises(InputError, match="out buffer"):
+        render_stack([None] * F, ORIGIN, CFG, out=np.zeros((5, F, 3, 3), np.float32))
