@@ -1,0 +1,75 @@
+"""Inference engines behind one runner interface, registered by name.
+
+``ENGINES`` is the table: name -> where the runner lives and what to install for it. Runner
+modules are imported only when their engine is asked for, and each imports its own package
+lazily, so ``import plop_runtime`` never loads openvino or tensorrt.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+from dataclasses import dataclass
+from typing import Any
+
+from ..bundle import Bundle
+from ..errors import EngineError, EngineUnavailableError
+from .base import Runner
+
+
+@dataclass(frozen=True)
+class EngineEntry:
+    """Where a runner lives and what it needs."""
+
+    name: str
+    module: str  # relative to this package
+    cls: str
+    packages: tuple[str, ...]  # importable module names the engine needs
+    install: str  # what to run when they are missing
+    doc: str
+
+
+ENGINES: dict[str, EngineEntry] = {}
+
+
+def register_engine(entry: EngineEntry) -> EngineEntry:
+    ENGINES[entry.name] = entry
+    return entry
+
+
+register_engine(EngineEntry("onnxruntime", ".onnxruntime", "OnnxRuntimeRunner", ("onnxruntime",),
+                            "pip install plop-runtime", "ONNX Runtime CPU (default)"))
+register_engine(EngineEntry("openvino", ".openvino", "OpenVinoRunner", ("openvino",),
+                            "pip install plop-runtime[openvino]", "OpenVINO CPU; BF16/INT8 on AMX"))
+register_engine(EngineEntry("tensorrt", ".tensorrt", "TensorRtRunner", ("tensorrt", "polygraphy"),
+                            "pip install plop-runtime[tensorrt]", "TensorRT via Polygraphy (NVIDIA GPU)"))
+
+
+def available_engines() -> dict[str, bool]:
+    """Engine name -> whether its packages are importable here (nothing is imported)."""
+    return {name: all(importlib.util.find_spec(p) is not None for p in e.packages) for name, e in ENGINES.items()}
+
+
+def runner_class(name: str) -> type[Runner]:
+    """The runner class for an engine name; EngineUnavailableError when unknown or not installed."""
+    entry = ENGINES.get(name)
+    if entry is None:
+        raise EngineUnavailableError(f"unknown engine {name!r}; known engines are {sorted(ENGINES)}")
+    missing = [p for p in entry.packages if importlib.util.find_spec(p) is None]
+    if missing:
+        raise EngineUnavailableError(f"engine {name!r} needs {missing}, which is not installed: {entry.install}")
+    module = importlib.import_module(entry.module, __name__)
+    return getattr(module, entry.cls)
+
+
+def create_runner(name: str, bundle: Bundle, threads: int = 2, **options: Any) -> Runner:
+    """An (inactive) runner of engine ``name`` for ``bundle``; options go to the runner."""
+    cls = runner_class(name)
+    try:
+        return cls(bundle, threads=threads, **options)
+    except TypeError as exc:
+        raise EngineError(f"engine {name!r} does not take these options: {exc}") from None
+
+
+__all__ = ["ENGINES", "EngineEntry", "Runner", "available_engines", "create_runner", "register_engine",
+           "runner_class"]

@@ -1,0 +1,241 @@
+"""ONNX Runtime CPU runner, the default engine.
+
+Session settings for a small car computer: ``intra_op_num_threads = threads``, one inter-op thread,
+sequential execution, every graph optimisation (ORT_ENABLE_ALL). Options:
+
+- ``affinity``: CPU ids (0-based, as ``os.sched_setaffinity``) to pin the intra-op worker threads
+  to, via the ``session.intra_op_thread_affinities`` entry where this ORT supports it. ORT's worker
+  threads are ``threads - 1`` (the calling thread is the first); ``affinity[1:]`` pins them, and
+  ``affinity[0]`` is left for the caller to pin itself with ``os.sched_setaffinity``.
+- ``spinning``: let idle intra-op threads spin (ORT's default, lowest latency) or sleep (False:
+  frees the cores between the 10 Hz ticks for other vehicle software).
+- ``cache``: True (default) keeps the optimised graph next to the bundle in ``.plop-cache/``, named
+  by the model sha256, the ORT version and a CPU tag (ORT_ENABLE_ALL output can hold
+  hardware-specific layouts), with a sidecar JSON holding that file's own sha256: a cached graph is
+  used only when its recorded hashes match. When the bundle folder is read-only the user cache
+  (``$XDG_CACHE_HOME/plop-runtime`` or ``~/.cache/plop-runtime``) is used; a path picks the folder;
+  False disables it. The cache only saves the optimisation time at start-up.
+- ``io_binding``: bind the outputs to buffers allocated once per shape and reused on every call
+  (the arrays returned are then overwritten by the next call: copy what you keep).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..bundle import Bundle, sha256_hex
+from ..errors import EngineError, EngineUnavailableError
+from .base import Runner
+
+CACHE_FOLDER = ".plop-cache"
+
+
+def _import_ort():
+    try:
+        import onnxruntime
+    except ImportError as exc:  # pragma: no cover - a core dependency
+        raise EngineUnavailableError(f"onnxruntime is not installed ({exc}); pip install plop-runtime") from None
+    return onnxruntime
+
+
+def _cpu_tag() -> str:
+    """Short hash of the CPU's model and feature flags (an optimised graph is tied to them)."""
+    text = platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("model name", "flags")):
+                    text += line
+                if line.startswith("flags"):
+                    break
+    except OSError:
+        text += platform.processor()
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+def user_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "plop-runtime"
+
+
+class OnnxRuntimeRunner(Runner):
+    """ONNX Runtime on CPU. See the module docstring for the options."""
+
+    name = "onnxruntime"
+
+    def __init__(self, bundle: Bundle, threads: int = 2, affinity: list[int] | tuple[int, ...] | None = None,
+                 spinning: bool = True, cache: bool | str | Path = True, io_binding: bool = False,
+                 deterministic: bool = False) -> None:
+        super().__init__(bundle, threads)
+        self.ort = _import_ort()
+        if affinity is not None and (len(affinity) < threads or any(int(c) < 0 for c in affinity)):
+            raise EngineError(f"affinity needs {threads} non-negative CPU ids (one per thread), got {list(affinity)}")
+        self.affinity = None if affinity is None else [int(c) for c in affinity]
+        self.spinning = bool(spinning)
+        self.cache = cache
+        self.io_binding = bool(io_binding)
+        self.deterministic = bool(deterministic)
+        self.session = None
+        self.cache_path: Path | None = None
+        self.cache_hit = False
+        self._binding = None
+        self._out_buffers: dict[tuple[str, tuple[int, ...]], np.ndarray] = {}
+
+    # -- options ---------------------------------------------------------------------------------
+    def _options(self, optimise: bool):
+        ort = self.ort
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = self.threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimise
+                                       else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
+        so.log_severity_level = 3
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
+        if self.deterministic:
+            so.use_deterministic_compute = True
+        if self.affinity is not None and self.threads > 1:
+            # ORT numbers logical processors from 1; one entry per worker thread, ';'-separated.
+            so.add_session_config_entry("session.intra_op_thread_affinities",
+                                        ";".join(str(c + 1) for c in self.affinity[1:self.threads]))
+        if self.bundle.external_data:
+            names = list(self.bundle.external_data)
+            buffers = [self.bundle.external_data[n] for n in names]
+            so.add_external_initializers_from_files_in_memory(names, buffers, [len(b) for b in buffers])
+        return so
+
+    def _cache_dirs(self) -> list[Path]:
+        if self.cache is False or self.cache is None:
+            return []
+        if self.cache is not True:
+            return [Path(self.cache)]
+        return [self.bundle.path / CACHE_FOLDER, user_cache_dir()]
+
+    def _cache_name(self) -> str:
+        return f"{self.bundle.sha256[:16]}-ort{self.ort.__version__}-{_cpu_tag()}.onnx"
+
+    def _read_cache(self) -> bytes | None:
+        for folder in self._cache_dirs():
+            model, record = folder / self._cache_name(), folder / (self._cache_name() + ".json")
+            if not (model.is_file() and record.is_file()):
+                continue
+            try:
+                meta = json.loads(record.read_text())
+                data = model.read_bytes()
+            except (OSError, json.JSONDecodeError):
+                continue
+            if meta.get("model_sha256") == self.bundle.sha256 and meta.get("sha256") == sha256_hex(data):
+                self.cache_path = model
+                return data
+        return None
+
+    def _write_cache(self) -> str | None:
+        """A temporary path in the first writable cache folder for ORT to write the optimised graph to."""
+        for folder in self._cache_dirs():
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".onnx")
+                os.close(fd)
+                return tmp
+            except OSError:
+                continue
+        return None
+
+    def _commit_cache(self, tmp: str) -> None:
+        try:
+            data = Path(tmp).read_bytes()
+            if not data:
+                raise OSError("empty")
+            folder = Path(tmp).parent
+            final = folder / self._cache_name()
+            record = {"model_sha256": self.bundle.sha256, "sha256": sha256_hex(data), "ort": self.ort.__version__,
+                      "cpu_tag": _cpu_tag(), "threads_independent": True}
+            os.replace(tmp, final)
+            tmp_record = final.with_name(final.name + ".json.tmp")
+            tmp_record.write_text(json.dumps(record))
+            os.replace(tmp_record, final.with_name(final.name + ".json"))
+            self.cache_path = final
+        except OSError:
+            Path(tmp).unlink(missing_ok=True)
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def activate_impl(self) -> None:
+        ort = self.ort
+        providers = ["CPUExecutionProvider"]
+        cached = None if self.bundle.external_data else self._read_cache()
+        try:
+            if cached is not None:
+                # The cached graph is already optimised: don't run the optimisers on it again.
+                self.session = ort.InferenceSession(cached, sess_options=self._options(optimise=False),
+                                                    providers=providers)
+                self.cache_hit = True
+            else:
+                so = self._options(optimise=True)
+                tmp = None if self.bundle.external_data else self._write_cache()
+                if tmp is not None:
+                    so.optimized_model_filepath = tmp
+                self.session = ort.InferenceSession(self.bundle.model_bytes, sess_options=so, providers=providers)
+                if tmp is not None:
+                    self._commit_cache(tmp)
+        except Exception as exc:  # ORT raises its own exception types for bad graphs
+            raise EngineError(f"onnxruntime could not load bundle {self.bundle.path} ({self.bundle.sha256[:12]}): "
+                              f"{exc}") from exc
+        graph_inputs = {i.name for i in self.session.get_inputs()}
+        graph_outputs = [o.name for o in self.session.get_outputs()]
+        if graph_inputs != set(self.bundle.input_names) or set(graph_outputs) != set(self.bundle.output_names):
+            raise EngineError(f"model.onnx has inputs {sorted(graph_inputs)} and outputs {graph_outputs}, the manifest "
+                              f"declares {list(self.bundle.input_names)} and {list(self.bundle.output_names)}")
+        self._output_names = list(self.bundle.output_names)
+        if self.io_binding:
+            self._binding = self.session.io_binding()
+
+    def deactivate_impl(self) -> None:
+        self.session = None
+        self._binding = None
+        self._out_buffers.clear()
+
+    # -- inference -------------------------------------------------------------------------------
+    def _output_shape(self, spec, sizes: dict[str, int]) -> tuple[int, ...]:
+        return tuple(d if isinstance(d, int) else sizes[str(d)] for d in spec.shape)
+
+    def infer_impl(self, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        try:
+            if self._binding is None:
+                values = self.session.run(self._output_names, dict(feeds))
+                return dict(zip(self._output_names, values))
+            sizes = {}
+            for spec in self.input_specs:
+                for dim, size in zip(spec.shape, feeds[spec.name].shape):
+                    if not isinstance(dim, int):
+                        sizes[str(dim)] = size
+            binding = self._binding
+            binding.clear_binding_inputs()
+            binding.clear_binding_outputs()
+            for name, value in feeds.items():
+                binding.bind_cpu_input(name, np.ascontiguousarray(value))
+            result = {}
+            for spec in self.output_specs:
+                shape = self._output_shape(spec, sizes)
+                key = (spec.name, shape)
+                buf = self._out_buffers.get(key)
+                if buf is None:
+                    buf = self._out_buffers[key] = np.empty(shape, np.dtype(spec.dtype))
+                binding.bind_output(spec.name, "cpu", 0, buf.dtype, list(shape), buf.ctypes.data)
+                result[spec.name] = buf
+            self.session.run_with_iobinding(binding)
+            return result
+        except Exception as exc:
+            raise EngineError(f"onnxruntime inference failed: {exc}") from exc
+
+    def describe(self) -> dict[str, Any]:
+        return {"engine": self.name, "version": self.ort.__version__, "threads": self.threads,
+                "affinity": self.affinity, "spinning": self.spinning, "io_binding": self.io_binding,
+                "cache": str(self.cache_path) if self.cache_path else None, "cache_hit": self.cache_hit}

@@ -1,0 +1,198 @@
+"""What the Predictor returns: per-agent Gaussian mixtures of polynomial trajectories.
+
+Conventions (DESIGN.md): positions in metres in the ego frame at the prediction's time (x forward,
+y left); the future time grid is t = dt .. T*dt. A mode's mean is ``origin + poly(t)`` with the
+polynomial from ``coef`` (highest power first, no constant term, so the mean starts at
+``origin`` at t = 0). The ego's origin is (0, 0); a neighbour's is its current position.
+``sigmas`` are per step and per axis (x, y) of the ego frame; the model gives no correlation
+between axes or between steps, so the mixture's density at a step is
+``sum_k pi_k N(x; mean_kx, sigma_kx^2) N(y; mean_ky, sigma_ky^2)``.
+
+Modes are ranked by ``pi`` (descending, ties kept in the network's order): mode 0 is the most
+likely one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import poly
+from .geometry import ego_to_world
+from .health import HealthReport
+
+
+@dataclass(frozen=True)
+class AgentPrediction:
+    """K ranked modes for one agent.
+
+    coef (K, 2, D) m/s^j; pi (K,) summing to 1; means (K, T, 2) m, absolute ego-frame positions
+    on ``times``; sigmas (K, T, 2) m; origin (2,) m, the agent's current ego-frame position;
+    times (T,) s. ``agent`` is "ego" or the track id as a string; ``track_id`` / ``cls`` (class
+    name) are set for neighbours.
+    """
+
+    agent: str
+    coef: np.ndarray
+    pi: np.ndarray
+    means: np.ndarray
+    sigmas: np.ndarray
+    origin: np.ndarray
+    times: np.ndarray
+    track_id: int | None = None
+    cls: str | None = None
+
+    @property
+    def num_modes(self) -> int:
+        return int(self.pi.shape[0])
+
+    @property
+    def best(self) -> np.ndarray:
+        """Mean trajectory of the most likely mode, (T, 2) m."""
+        return self.means[0]
+
+    def at(self, times: np.ndarray | float, mode: int | None = None) -> np.ndarray:
+        """Mean positions at arbitrary ``times`` (s, from now): (K, len, 2), or (len, 2) for one mode.
+
+        Exact polynomial evaluation, so any time in 0 .. T*dt (and beyond, as an extrapolation).
+        """
+        t = np.atleast_1d(np.asarray(times, np.float64))
+        coef = self.coef if mode is None else self.coef[mode]
+        rel = poly.evaluate(coef, t)  # (K, 2, len) or (2, len)
+        return np.swapaxes(rel, -1, -2) + self.origin
+
+    def kinematics(self, times: np.ndarray | float, mode: int = 0) -> dict[str, np.ndarray]:
+        """Exact kinematics of one mode at ``times``: each entry (len,).
+
+        x, y (m, absolute ego frame), vx, vy (m/s), ax, ay (m/s^2), speed (m/s), heading (rad,
+        0 along ego +x, counter-clockwise), curvature (1/m, positive turning left).
+        """
+        t = np.atleast_1d(np.asarray(times, np.float64))
+        out = poly.kinematics(self.coef[mode], t)
+        out["x"] = out["x"] + self.origin[0]
+        out["y"] = out["y"] + self.origin[1]
+        return out
+
+    def sample(self, n: int, seed: int | np.random.Generator | None = None) -> np.ndarray:
+        """Draw ``n`` trajectories from the mixture: (n, T, 2) m on the time grid.
+
+        Each draw picks a mode with probability pi, then adds independent Gaussian noise per step
+        and per axis with that step's sigma (the model's per-step marginals; the draws are not
+        temporally smooth). The same integer seed gives the same draws.
+        """
+        if not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n must be a non-negative integer, got {n!r}")
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        p = np.asarray(self.pi, np.float64)
+        p = p / p.sum()
+        modes = rng.choice(self.num_modes, size=int(n), p=p)  # (n,)
+        noise = rng.standard_normal((int(n),) + self.means.shape[1:])  # (n, T, 2)
+        return self.means[modes] + self.sigmas[modes] * noise
+
+    def to_world(self, ego_pose: np.ndarray) -> np.ndarray:
+        """Mode means in the world frame given the ego's world pose [x, y, yaw]: (K, T, 2) m.
+
+        Only the means move: sigmas stay along the ego-frame axes they were predicted on.
+        """
+        return ego_to_world(self.means, np.asarray(ego_pose, np.float64))
+
+    def origin_world(self, ego_pose: np.ndarray) -> np.ndarray:
+        """The agent's current position in the world frame, (2,) m."""
+        return ego_to_world(self.origin, np.asarray(ego_pose, np.float64))
+
+    def to_dict(self, decimals: int = 4) -> dict[str, Any]:
+        """JSON-ready form: ranked probabilities and mean trajectories."""
+        return {"agent": self.agent, "track_id": self.track_id, "class": self.cls,
+                "origin": np.round(self.origin, decimals).tolist(),
+                "probabilities": np.round(self.pi, 6).tolist(),
+                "prediction": np.round(self.means, decimals).tolist()}
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One tick's result.
+
+    ego: the ego's modes for ``command``; neighbours: the real neighbours only (masked rows
+    dropped), nearest first as the preprocessing ordered them; seg: (H, W) uint8 class ids over
+    config.seg_classes at the model's image size, or None when the bundle has no segmentation;
+    health: what was degraded and how long it took; timestamp: s, of the newest frame.
+    """
+
+    ego: AgentPrediction
+    neighbours: list[AgentPrediction]
+    seg: np.ndarray | None
+    health: HealthReport
+    command: str
+    timestamp: float
+    times: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+
+    def target_point(self, horizon_s: float = 1.0) -> np.ndarray:
+        """The ego-frame point ``horizon_s`` ahead on the most likely ego mode, (2,) m.
+
+        This is what the paper's controller tracks; the ego output already corresponds to the
+        command the prediction was made with.
+        """
+        return self.ego.at(float(horizon_s), mode=0)[0]
+
+    def agents(self) -> list[AgentPrediction]:
+        return [self.ego] + list(self.neighbours)
+
+    def to_dict(self, decimals: int = 4) -> dict[str, Any]:
+        return {"timestamp": self.timestamp, "command": self.command,
+                "agents": [a.to_dict(decimals) for a in self.agents()], "health": self.health.to_dict()}
+
+
+def rank_modes(pi: np.ndarray) -> np.ndarray:
+    """Indices sorting modes by descending pi along the last axis, stable for ties."""
+    return np.argsort(-pi, axis=-1, kind="stable")
+
+
+class OutputDecoder:
+    """Turns raw engine outputs into :class:`AgentPrediction` objects, vectorised over agents.
+
+    The position basis on the time grid is computed once; every call evaluates all agents' modes
+    with one matrix product.
+    """
+
+    def __init__(self, horizon: int, dt: float, degree: int) -> None:
+        self.times = poly.time_grid(horizon, dt)  # (T,)
+        self.basis = poly.basis(self.times, degree)  # (T, D)
+        self._basis_t = np.ascontiguousarray(self.basis.T)  # (D, T)
+
+    def decode(self, coef: np.ndarray, sigma: np.ndarray, pi: np.ndarray, origins: np.ndarray) -> tuple:
+        """Rank and evaluate A agents at once.
+
+        coef (A, K, 2, D), sigma (A, K, 2, T), pi (A, K), origins (A, 2).
+        Returns ranked coef (A, K, 2, D), pi (A, K), means (A, K, T, 2), sigmas (A, K, T, 2), float64.
+        """
+        order = rank_modes(pi)  # (A, K)
+        coef = np.take_along_axis(np.asarray(coef, np.float64), order[:, :, None, None], axis=1)
+        sigma = np.take_along_axis(np.asarray(sigma, np.float64), order[:, :, None, None], axis=1)
+        pi = np.take_along_axis(np.asarray(pi, np.float64), order, axis=1)
+        means = np.swapaxes(coef @ self._basis_t, -1, -2)  # (A, K, T, 2); matmul, not einsum: 20x faster here
+        means = means + origins[:, None, None, :]
+        sigmas = np.swapaxes(sigma, -1, -2)  # (A, K, T, 2)
+        return coef, pi, means, sigmas
+
+    def agents(self, coef: np.ndarray, sigma: np.ndarray, pi: np.ndarray, origins: np.ndarray, names: list[str],
+               track_ids: list[int | None] | None = None, classes: list[str | None] | None = None
+               ) -> list[AgentPrediction]:
+        if len(names) == 0:
+            return []
+        coef, pi, means, sigmas = self.decode(coef, sigma, pi, np.asarray(origins, np.float64).reshape(-1, 2))
+        track_ids = track_ids or [None] * len(names)
+        classes = classes or [None] * len(names)
+        return [AgentPrediction(names[a], coef[a], pi[a], means[a], sigmas[a],
+                                np.asarray(origins[a], np.float64).copy(), self.times, track_ids[a], classes[a])
+                for a in range(len(names))]
+
+
+def seg_classes(seg_logits: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Class-id mask (H, W) uint8 from logits (C, H, W); ``out`` is reused when given."""
+    ids = np.argmax(seg_logits, axis=0)  # (H, W)
+    if out is None or out.shape != ids.shape:
+        return ids.astype(np.uint8)
+    np.copyto(out, ids, casting="unsafe")
+    return out
