@@ -1,0 +1,207 @@
+"""Stage 5: write the deployment bundle (model.onnx + plop.json), atomically.
+
+The bundle is assembled in a temporary folder next to the target and moved into place with
+``os.replace``; an existing bundle is first moved aside and removed only after the new one is in
+place (restored if the move fails), so an interrupted export never leaves a half-written bundle
+where a good one was.
+
+The manifest is embedded in the ONNX ``metadata_props`` under ``ONNX_METADATA_KEY`` before the
+file is hashed. The embedded copy is plop.json without ``files.model.sha256`` and
+``files.model.bytes`` (a file cannot contain its own hash, nor know its final size while its
+metadata is being written); ``plop_runtime.bundle.load_bundle`` compares the two the same way.
+The real loader, with hash / schema / path checks, is ``plop_runtime.bundle``; :func:`read_bundle`
+here is the small reader the export tests use.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import onnx
+
+from plop_runtime import spec
+from plop_runtime.config import PLOPConfig
+from plop_runtime.errors import BundleNotFoundError, ExportError, IntegrityError, ManifestError
+
+from .onnx_export import save_model
+
+MODEL_NAME = "model.onnx"
+MANIFEST_NAME = "plop.json"
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def tool_versions() -> dict[str, str | None]:
+    """Versions of the tools that made the bundle (None where one is not installed)."""
+    from importlib import metadata
+
+    versions: dict[str, str | None] = {}
+    for name, dist in (("torch", "torch"), ("onnx", "onnx"), ("onnxruntime", "onnxruntime"),
+                       ("polygraphy", "polygraphy"), ("plop_deploy", "plop-deploy"), ("plop_runtime", "plop-runtime")):
+        try:
+            versions[name] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def build_manifest(*, config: PLOPConfig, variant: str, outputs: tuple[str, ...], inputs: tuple[str, ...],
+                   precision: str, quantization: dict | None, source_checkpoint: dict, reports: dict,
+                   opset: int, exporter: str) -> dict[str, Any]:
+    """The plop.json content, without ``files`` (filled in by :func:`write_bundle`)."""
+    if precision not in ("fp32", "int8"):
+        raise ExportError(f"precision must be 'fp32' or 'int8', got {precision!r}")
+    manifest = {
+        "format": spec.MANIFEST_FORMAT,
+        "schema_version": spec.MANIFEST_SCHEMA,
+        "variant": variant,
+        "outputs_kept": list(outputs),
+        "precision": precision,
+        "quantization": quantization,
+        "config": config.to_dict(),
+        "inputs": spec.io_description(inputs, config, outputs=False),
+        "outputs": spec.io_description(outputs, config, outputs=True),
+        "source_checkpoint": source_checkpoint,
+        "reports": reports,
+        "tools": tool_versions(),
+        "opset": opset,
+        "exporter": exporter,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    return json_clean(manifest)
+
+
+def json_clean(value: Any) -> Any:
+    """JSON round-trip form: tuples become lists, non-finite floats None (NaN != NaN breaks comparisons)."""
+    if isinstance(value, dict):
+        return {str(k): json_clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_clean(v) for v in value]
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if hasattr(value, "item") and not isinstance(value, (str, bytes)):  # numpy scalars
+        return json_clean(value.item())
+    return value
+
+
+def embedded_manifest(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The manifest as embedded in the ONNX: without files.model.sha256 / bytes."""
+    out = copy.deepcopy(manifest)
+    model = out.get("files", {}).get("model")
+    if isinstance(model, dict):
+        model.pop("sha256", None)
+        model.pop("bytes", None)
+    return out
+
+
+def write_bundle(out: str | Path, onnx_path: str | Path, manifest: dict[str, Any]) -> Path:
+    """Write ``out``/model.onnx (with the manifest embedded) and ``out``/plop.json, atomically.
+
+    ``manifest`` comes from :func:`build_manifest`; its ``files`` entry is filled in here.
+    Returns the bundle folder.
+    """
+    out = Path(out).absolute()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"{out} exists and is not a folder; choose another --out")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        manifest = copy.deepcopy(manifest)
+        model = onnx.load(str(onnx_path))
+        external = model.ByteSize() > 2 * 1024**3
+        manifest["files"] = {"model": {"path": MODEL_NAME}}
+        if external:
+            manifest["files"]["model_data"] = {"path": MODEL_NAME + ".data"}
+        _embed(model, embedded_manifest(manifest))
+        save_model(model, tmp / MODEL_NAME)
+        for key, entry in manifest["files"].items():
+            path = tmp / entry["path"]
+            if not path.is_file():
+                raise ExportError(f"bundle file {entry['path']} was not written")
+            entry.update(sha256=sha256_file(path), bytes=path.stat().st_size)
+        text = json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False) + "\n"
+        _write_text(tmp / MANIFEST_NAME, text)
+        _fsync_dir(tmp)
+        _swap_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _embed(model: onnx.ModelProto, manifest: dict[str, Any]) -> None:
+    for i in reversed(range(len(model.metadata_props))):
+        if model.metadata_props[i].key == spec.ONNX_METADATA_KEY:
+            del model.metadata_props[i]
+    entry = model.metadata_props.add()
+    entry.key = spec.ONNX_METADATA_KEY
+    entry.value = json.dumps(manifest, sort_keys=True, allow_nan=False)
+
+
+def _write_text(path: Path, text: str) -> None:
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _swap_into_place(tmp: Path, out: Path) -> None:
+    """Move ``tmp`` to ``out``; an existing ``out`` is moved aside first and removed last."""
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        old.rmdir()
+        os.replace(out, old)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        if old is not None:
+            os.replace(old, out)
+        raise
+    _fsync_dir(out.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def read_bundle(path: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Minimal reader for tests: (plop.json, manifest embedded in model.onnx), hashes checked."""
+    root = Path(path)
+    manifest_path = root / MANIFEST_NAME
+    if not manifest_path.is_file():
+        raise BundleNotFoundError(f"{root} holds no {MANIFEST_NAME}")
+    manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    for key, entry in manifest["files"].items():
+        found = sha256_file(root / entry["path"])
+        if found != entry["sha256"]:
+            raise IntegrityError(f"{entry['path']}: sha256 {found} != manifest {entry['sha256']}")
+    model = onnx.load(str(root / manifest["files"]["model"]["path"]), load_external_data=False)
+    props = {p.key: p.value for p in model.metadata_props}
+    if spec.ONNX_METADATA_KEY not in props:
+        raise ManifestError(f"{MODEL_NAME} has no {spec.ONNX_METADATA_KEY!r} metadata")
+    return manifest, json.loads(props[spec.ONNX_METADATA_KEY])

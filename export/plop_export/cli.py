@@ -1,0 +1,72 @@
+"""``plop-export``: checkpoint to deployment bundle. Parses arguments and calls :func:`export_bundle`."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from plop_runtime.errors import PlopError
+from plop_runtime.spec import OUTPUT_NAMES
+
+from .onnx_export import DEFAULT_OPSET, EXPORTERS
+from .quantize import ACTIVATION_TYPES, CALIB_METHODS, HEAD_POLICIES
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plop-export", description="Prune, export, quantise, verify and bundle a PLOP checkpoint.")
+    p.add_argument("checkpoint", help="checkpoint file written by plop-train")
+    p.add_argument("--out", required=True, help="bundle folder to write (replaced atomically if it exists)")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--ego-only", action="store_const", dest="variant", const="ego-only",
+                       help="ego trajectories only (no segmentation, no neighbours)")
+    which.add_argument("--no-seg", action="store_const", dest="variant", const="no-seg",
+                       help="trajectories only (no segmentation decoder)")
+    which.add_argument("--keep", metavar="OUTPUTS", help=f"comma-separated outputs to keep, from {','.join(OUTPUT_NAMES)}")
+    q = p.add_mutually_exclusive_group()
+    q.add_argument("--int8", action="store_true", help="static INT8 (QDQ), calibrated on --calib DATA")
+    q.add_argument("--int8-dynamic", action="store_true", help="dynamic INT8, no calibration data needed")
+    p.add_argument("--calib", metavar="DATA", help="dataset folder for calibration (train split)")
+    p.add_argument("--calib-samples", type=int, default=64, metavar="N", help="calibration samples (default 64)")
+    p.add_argument("--calib-method", choices=CALIB_METHODS, default="minmax")
+    p.add_argument("--activation-type", choices=ACTIVATION_TYPES, default="qint8")
+    p.add_argument("--heads", choices=HEAD_POLICIES, default="measure",
+                   help="output heads in float, int8, or measure both and choose (default)")
+    p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
+    p.add_argument("--exporter", choices=EXPORTERS, default="torchscript")
+    p.add_argument("--max-accuracy-loss", type=float, default=2.0, metavar="PCT",
+                   help="largest relative minADE loss allowed, percent (default 2)")
+    p.add_argument("--eval-data", metavar="DATA", help="dataset for the accuracy check (test split, else val); "
+                                                       "default: the --calib dataset")
+    p.add_argument("--eval-samples", type=int, default=200, metavar="N")
+    p.add_argument("--tensorrt", action="store_true", help="also build a TensorRT engine (needs an NVIDIA GPU)")
+    p.add_argument("--quiet", action="store_true", help="warnings and errors only")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr)
+    from .pipeline import export_bundle
+
+    precision = "int8" if (args.int8 or args.int8_dynamic) else "fp32"
+    recipe = "static-qdq" if args.int8 else "dynamic" if args.int8_dynamic else None
+    try:
+        if args.int8 and not args.calib:
+            raise PlopError("--int8 needs calibration data: --calib DATA (or use --int8-dynamic)")
+        out = export_bundle(
+            args.checkpoint, args.out, variant=args.variant,
+            keep=[k.strip() for k in args.keep.split(",") if k.strip()] if args.keep else None,
+            precision=precision, recipe=recipe, calib_data=args.calib, calib_samples=args.calib_samples,
+            calib_method=args.calib_method, activation_type=args.activation_type, heads=args.heads,
+            eval_data=args.eval_data, eval_samples=args.eval_samples, opset=args.opset, exporter=args.exporter,
+            max_accuracy_loss=args.max_accuracy_loss / 100.0, tensorrt=args.tensorrt, progress=not args.quiet)
+    except PlopError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

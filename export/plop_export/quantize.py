@@ -1,0 +1,359 @@
+"""Stage 3: INT8 quantisation with ONNX Runtime.
+
+Recipes (the table :data:`RECIPES`, keyed by name):
+
+- "static-qdq": static quantisation in QDQ form, per-channel QInt8 weights, activations QInt8 or
+  QUInt8, calibrated on real samples read through the runtime's own preprocessing
+  (``SampleReader.model_inputs``), range estimation minmax | entropy | percentile. The model goes
+  through ``quant_pre_process`` (symbolic shape inference, basic optimisation) first.
+- "dynamic": ``quantize_dynamic`` for when there is no calibration data: QInt8 weights of the
+  fully connected layers (Gemm rewritten as MatMul + Add, which the dynamic quantiser knows) and
+  ``DynamicQuantizeLSTM`` for the LSTMs; convolutions stay in float (ONNX Runtime's dynamic
+  ConvInteger is slower than float on CPU).
+
+Kept in float, both recipes: the LSTMs (the static quantiser has no QDQ LSTM) and every output's
+tail, i.e. each path from a graph output back to its last weighted layer (Gemm / MatMul / Conv),
+inclusive: the heads' last FC, their split / reshape / coefficient gain, softplus and softmax, and
+the segmentation classifier. With ``heads="measure"`` (the default of the static recipe) the
+model is quantised both ways and the heads are quantised only if that costs no more than
+:data:`HEAD_ERROR_MARGIN` relative error over keeping them in float; both measurements and the
+decision go into the manifest.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+from plop_runtime.errors import ConfigError, ExportError
+
+CALIB_METHODS = ("minmax", "entropy", "percentile")
+ACTIVATION_TYPES = ("qint8", "quint8")
+HEAD_POLICIES = ("float", "int8", "measure")
+HEAD_ERROR_MARGIN = 0.05  # quantised heads must not raise the output error by more than 5 %
+WEIGHTED_OPS = ("Gemm", "MatMul", "Conv")
+_TAIL_STOPS = ("Shape", "LSTM")  # shape arithmetic and the track encoders are not part of a head's data path
+
+
+@dataclass(frozen=True)
+class QuantConfig:
+    """One quantisation run. ``calib_samples`` caps how many calibration samples are read."""
+
+    recipe: str = "static-qdq"
+    calib_method: str = "minmax"
+    calib_samples: int = 64
+    per_channel: bool = True
+    activation_type: str = "qint8"
+    weight_type: str = "qint8"
+    heads: str = "measure"
+    percentile: float = 99.999
+
+    def __post_init__(self) -> None:
+        if self.recipe not in RECIPES:
+            raise ConfigError(f"unknown quantisation recipe {self.recipe!r}; choose one of {sorted(RECIPES)}")
+        if self.calib_method not in CALIB_METHODS:
+            raise ConfigError(f"unknown calibration method {self.calib_method!r}; choose one of {list(CALIB_METHODS)}")
+        if self.activation_type not in ACTIVATION_TYPES:
+            raise ConfigError(f"activation_type must be one of {list(ACTIVATION_TYPES)}, got {self.activation_type!r}")
+        if self.weight_type != "qint8":
+            raise ConfigError(f"weight_type must be 'qint8' (per-channel symmetric weights), got {self.weight_type!r}")
+        if self.heads not in HEAD_POLICIES:
+            raise ConfigError(f"heads must be one of {list(HEAD_POLICIES)}, got {self.heads!r}")
+        if self.calib_samples < 1:
+            raise ConfigError(f"calib_samples must be >= 1, got {self.calib_samples}")
+        if not 90.0 < self.percentile <= 100.0:
+            raise ConfigError(f"percentile must be in (90, 100], got {self.percentile}")
+
+
+@dataclass
+class QuantResult:
+    """What a recipe did; ``to_dict`` is the manifest's "quantization" entry."""
+
+    path: Path
+    config: QuantConfig
+    calib_samples: int
+    nodes_excluded: list[str]
+    ops_quantized: dict[str, int]
+    head_decision: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        c = self.config
+        entry = {"recipe": c.recipe, "calib_method": c.calib_method if c.recipe == "static-qdq" else None,
+                 "calib_samples": self.calib_samples, "per_channel": c.per_channel,
+                 "activation_type": c.activation_type if c.recipe == "static-qdq" else "dynamic uint8",
+                 "weight_type": c.weight_type, "format": "QDQ" if c.recipe == "static-qdq" else "QOperator (integer ops)",
+                 "nodes_excluded": self.nodes_excluded, "ops_quantized": self.ops_quantized,
+                 "heads": self.head_decision}
+        if c.recipe == "static-qdq" and c.calib_method == "percentile":
+            entry["percentile"] = c.percentile
+        return entry
+
+
+# Graph helpers -----------------------------------------------------------------------------------
+
+def float_tail_nodes(model: onnx.ModelProto) -> list[str]:
+    """Nodes from each graph output back to (and including) its last Gemm / MatMul / Conv."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    seen: set[str] = set()
+    order: list[str] = []
+    stack = [o.name for o in model.graph.output]
+    while stack:
+        tensor = stack.pop()
+        node = producer.get(tensor)
+        if node is None or node.name in seen:
+            continue
+        seen.add(node.name)
+        order.append(node.name)
+        if node.op_type in WEIGHTED_OPS or node.op_type in _TAIL_STOPS:
+            continue
+        stack.extend(node.input)
+    return sorted(order)
+
+
+def lstm_nodes(model: onnx.ModelProto) -> list[str]:
+    return sorted(n.name for n in model.graph.node if n.op_type == "LSTM")
+
+
+def _name_nodes(model: onnx.ModelProto) -> None:
+    """Give every node a unique name (the quantiser's include/exclude lists are by name)."""
+    used: set[str] = set()
+    for i, node in enumerate(model.graph.node):
+        if not node.name or node.name in used:
+            node.name = f"{node.op_type}_{i}"
+        used.add(node.name)
+
+
+def gemm_to_matmul(model: onnx.ModelProto) -> int:
+    """Rewrite Gemm(A, W, b) with constant W (alpha = beta = 1, transA = 0) as MatMul + Add.
+
+    ONNX Runtime's dynamic quantiser handles MatMul, not Gemm. Returns how many were rewritten.
+    """
+    inits = {i.name: i for i in model.graph.initializer}
+    nodes, rewritten = [], 0
+    for node in model.graph.node:
+        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        if (node.op_type != "Gemm" or node.input[1] not in inits or attrs.get("transA", 0)
+                or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0):
+            nodes.append(node)
+            continue
+        w = numpy_helper.to_array(inits[node.input[1]])
+        if attrs.get("transB", 0):
+            w = w.T
+        w_name = node.input[1] + "_matmul"
+        model.graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(w), w_name))
+        has_bias = len(node.input) > 2 and node.input[2]
+        mm_out = node.output[0] + "_mm" if has_bias else node.output[0]
+        nodes.append(helper.make_node("MatMul", [node.input[0], w_name], [mm_out], name=node.name + "_MatMul"))
+        if has_bias:
+            nodes.append(helper.make_node("Add", [mm_out, node.input[2]], [node.output[0]], name=node.name + "_Add"))
+        rewritten += 1
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    used = {i for n in model.graph.node for i in n.input}
+    keep = [i for i in model.graph.initializer if i.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(keep)
+    return rewritten
+
+
+def count_ops(model: onnx.ModelProto) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for n in model.graph.node:
+        counts[n.op_type] = counts.get(n.op_type, 0) + 1
+    return counts
+
+
+# Calibration -------------------------------------------------------------------------------------
+
+def calibration_reader(feeds: Iterable[dict[str, np.ndarray]], input_names: list[str], total: int | None = None,
+                       progress: bool = True):
+    """An ONNX Runtime CalibrationDataReader over feed dicts (each a batch-1 sample)."""
+    from onnxruntime.quantization import CalibrationDataReader
+    from tqdm import tqdm
+
+    class _Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._it: Iterator = iter(tqdm(feeds, total=total, desc="calibration", disable=not progress, leave=False))
+
+        def get_next(self):
+            f = next(self._it, None)
+            if f is None:
+                return None
+            missing = [n for n in input_names if n not in f]
+            if missing:
+                raise ExportError(f"calibration sample lacks inputs {missing}; the samples must come from SampleReader")
+            return {n: np.ascontiguousarray(f[n]) for n in input_names}
+
+    return _Reader()
+
+
+def sample_feeds(samples, limit: int) -> tuple[list[dict[str, np.ndarray]], int]:
+    """Up to ``limit`` batch-1 feeds from a SampleSource, evenly spread over it (never N = 0)."""
+    from .verify import _ensure_neighbours
+
+    n = len(samples)
+    if n == 0:
+        raise ExportError("the calibration data has no samples; point --calib at a dataset with a train split")
+    idx = np.unique(np.linspace(0, n - 1, min(limit, n)).round().astype(int))
+    return [_ensure_neighbours(samples.model_inputs(int(i))) for i in idx], len(idx)
+
+
+# Recipes -----------------------------------------------------------------------------------------
+
+def _static(src: Path, dst: Path, config: QuantConfig, feeds: list[dict[str, np.ndarray]], exclude: list[str],
+            progress: bool) -> None:
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
+              "percentile": CalibrationMethod.Percentile}[config.calib_method]
+    model = onnx.load(str(src))
+    inputs = [i.name for i in model.graph.input]
+    extra: dict = {}
+    if config.calib_method == "percentile":
+        extra["CalibPercentile"] = config.percentile
+    with _quiet():
+        quantize_static(str(src), str(dst), calibration_reader(feeds, inputs, len(feeds), progress),
+                        quant_format=QuantFormat.QDQ, per_channel=config.per_channel,
+                        activation_type=QuantType.QInt8 if config.activation_type == "qint8" else QuantType.QUInt8,
+                        weight_type=QuantType.QInt8, nodes_to_exclude=exclude, calibrate_method=method,
+                        extra_options=extra)
+
+
+def _dynamic(src: Path, dst: Path, config: QuantConfig, exclude: list[str]) -> None:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    with _quiet():
+        quantize_dynamic(str(src), str(dst), per_channel=config.per_channel, weight_type=QuantType.QInt8,
+                         op_types_to_quantize=["MatMul", "LSTM"], nodes_to_exclude=exclude)
+
+
+RECIPES: dict[str, str] = {
+    "static-qdq": "static QDQ, calibrated; per-channel QInt8 weights; LSTMs and output tails in float",
+    "dynamic": "dynamic INT8 without calibration: MatMul/Gemm and LSTM (DynamicQuantizeLSTM); convolutions in float",
+}
+
+
+def quantize(fp32_path: str | Path, out_path: str | Path, config: QuantConfig, *, calib=None,
+             score: Callable[[Path], float] | None = None, progress: bool = True) -> QuantResult:
+    """Quantise ``fp32_path`` into ``out_path`` with ``config``'s recipe.
+
+    calib: a SampleSource (``__len__``, ``model_inputs(i)``) for "static-qdq"; ignored by "dynamic".
+    score: error of a candidate INT8 model (lower is better) used by ``heads="measure"``; without
+    it the calibration feeds' output error against the FP32 model is used.
+    """
+    fp32_path, out_path = Path(fp32_path), Path(out_path)
+    if config.recipe == "static-qdq" and calib is None:
+        raise ExportError("static INT8 quantisation needs calibration data (--calib DATA); "
+                          "without it use the dynamic recipe (--int8-dynamic)")
+    with tempfile.TemporaryDirectory(prefix="plop-quant-", dir=out_path.parent) as tmp:
+        tmp = Path(tmp)
+        pre = tmp / "pre.onnx"
+        _preprocess(fp32_path, pre, config.recipe)
+        model = onnx.load(str(pre))
+        tail = float_tail_nodes(model)
+        lstms = lstm_nodes(model)
+        if config.recipe == "dynamic":
+            exclude = sorted(set(tail))
+            _dynamic(pre, out_path, config, exclude)
+            result = QuantResult(out_path, config, 0, exclude, {}, {"policy": "float", "measured": False})
+        else:
+            feeds, used = sample_feeds(calib, config.calib_samples)
+            score = score or output_error(fp32_path, feeds)
+            float_heads = sorted(set(tail) | set(lstms))
+            decision: dict = {"policy": config.heads, "tail_nodes": len(tail)}
+            if config.heads in ("float", "measure"):
+                _static(pre, out_path, config, feeds, float_heads, progress)
+                exclude = float_heads
+            if config.heads == "measure":
+                err_float = score(out_path)
+                alt = tmp / "heads-int8.onnx"
+                _static(pre, alt, config, feeds, lstms, progress)
+                err_int8 = score(alt)
+                quantise_heads = err_int8 <= err_float * (1 + HEAD_ERROR_MARGIN)
+                decision.update(error_heads_float=err_float, error_heads_int8=err_int8,
+                                margin=HEAD_ERROR_MARGIN, chosen="int8" if quantise_heads else "float")
+                if quantise_heads:
+                    alt.replace(out_path)
+                    exclude = lstms
+            elif config.heads == "int8":
+                _static(pre, out_path, config, feeds, lstms, progress)
+                exclude = lstms
+                decision["chosen"] = "int8"
+            if config.heads == "float":
+                decision["chosen"] = "float"
+            result = QuantResult(out_path, config, used, exclude, {}, decision)
+    quantized = onnx.load(str(out_path))
+    ops = count_ops(quantized)
+    result.ops_quantized = {k: v for k, v in ops.items()
+                            if k in ("QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear", "MatMulInteger",
+                                     "DynamicQuantizeLSTM", "ConvInteger", "QLinearMatMul", "QLinearConv")}
+    try:
+        onnx.checker.check_model(quantized)
+    except onnx.checker.ValidationError as exc:
+        raise ExportError(f"the {config.recipe} INT8 model fails onnx.checker: {exc}") from None
+    return result
+
+
+def _preprocess(src: Path, dst: Path, recipe: str) -> None:
+    """quant_pre_process (shape inference + basic optimisation), names every node; Gemm -> MatMul for dynamic."""
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    with _quiet():
+        quant_pre_process(str(src), str(dst), skip_symbolic_shape=False)
+    model = onnx.load(str(dst))
+    _name_nodes(model)
+    if recipe == "dynamic":
+        gemm_to_matmul(model)
+    onnx.save_model(model, str(dst))
+
+
+def output_error(fp32_path: Path, feeds: list[dict[str, np.ndarray]]) -> Callable[[Path], float]:
+    """Mean over outputs of (mean |int8 - fp32|) / std(fp32), on ``feeds``."""
+    import onnxruntime as ort
+
+    def session(path: Path):
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 2
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    ref_sess = session(fp32_path)
+    names = [o.name for o in ref_sess.get_outputs()]
+    refs = [ref_sess.run(None, f) for f in _for_session(ref_sess, feeds)]
+
+    def score(path: Path) -> float:
+        sess = session(path)
+        outs = [sess.run(names, f) for f in _for_session(sess, feeds)]
+        errors = []
+        for j in range(len(names)):
+            ref = np.concatenate([r[j].ravel() for r in refs])
+            got = np.concatenate([o[j].ravel() for o in outs])
+            errors.append(float(np.abs(got - ref).mean() / max(float(ref.std()), 1e-6)))
+        return float(np.mean(errors))
+
+    return score
+
+
+def _for_session(sess, feeds: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+    names = [i.name for i in sess.get_inputs()]
+    return [{n: f[n] for n in names} for f in feeds]
+
+
+@contextlib.contextmanager
+def _quiet():
+    root = logging.getLogger()
+    previous = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        root.setLevel(previous)

@@ -1,0 +1,62 @@
+"""``plop-bench``: a thin CLI over :func:`plop_runtime.bench.run_bench`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .errors import PlopError
+
+
+def _cores(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cores takes a comma-separated list of CPU ids, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plop-bench", description="Benchmark PLOP bundles on pinned CPU cores.")
+    p.add_argument("bundles", nargs="+", help="bundle folders made by plop-export")
+    p.add_argument("--fps", action="store_true", help="measure FPS and latency (the default and only mode)")
+    p.add_argument("--engine", default="onnxruntime",
+                   help="comma-separated engines: onnxruntime, openvino, openvino:bf16 (BF16 hint)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--cores", type=_cores, default=None, help="pin to these CPU ids, e.g. 0,1")
+    p.add_argument("--data", default=None, help="dataset directory whose drive logs are replayed")
+    p.add_argument("--frames", type=int, default=200, help="frames preloaded from the drive")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds measured per case")
+    p.add_argument("--warmup", type=float, default=3.0, help="seconds of warm-up per case")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--end-to-end", action="store_true", help="only end to end (raw frame to trajectories)")
+    mode.add_argument("--engine-only", action="store_true", help="only the engine on prepared feeds")
+    p.add_argument("--vs-torch", metavar="CKPT", default=None,
+                   help="also run this checkpoint in PyTorch eager FP32 and torch.compile BF16 (needs the toolchain)")
+    p.add_argument("--json", dest="json_out", default=None)
+    p.add_argument("--markdown", dest="markdown_out", default=None)
+    p.add_argument("--plot", dest="plot_out", default=None)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .bench import BenchSettings, format_table, run_bench, write_outputs
+
+    try:
+        settings = BenchSettings(
+            bundles=tuple(args.bundles), engines=tuple(e.strip() for e in args.engine.split(",") if e.strip()),
+            threads=args.threads, cores=args.cores, data=args.data, duration=args.duration, warmup=args.warmup,
+            end_to_end=not args.engine_only, engine_only=not args.end_to_end, vs_torch=args.vs_torch,
+            frames=args.frames)
+        report = run_bench(settings, progress=not args.no_progress)
+        print(format_table(report))
+        write_outputs(report, args.json_out, args.markdown_out, args.plot_out)
+    except PlopError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,50 @@
+"""Facts about the machine a benchmark ran on (CPU model and flags, cores, library versions)."""
+
+from __future__ import annotations
+
+import os
+import platform
+from importlib import metadata
+
+CPU_FLAGS_OF_INTEREST = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_tile", "amx_int8",
+                         "amx_bf16", "amx_fp16")
+
+
+def cpu_info() -> dict:
+    """CPU model, the SIMD/AMX flags that matter for INT8/BF16 inference, and the usable cores."""
+    model, flags = platform.processor() or "unknown", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and model in ("unknown", "", "x86_64"):
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    except OSError:
+        pass
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    return {"model": model, "machine": platform.machine(), "logical_cpus": os.cpu_count(), "usable_cores": cores,
+            "flags": [f for f in CPU_FLAGS_OF_INTEREST if f in flags]}
+
+
+def library_versions(names: tuple[str, ...] = ("plop-runtime", "numpy", "onnxruntime", "openvino",
+                                                "opencv-python-headless", "torch", "onnx")) -> dict:
+    out = {"python": platform.python_version()}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def memory_total_gib() -> float | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    return round(int(line.split()[1]) / 2**20, 1)
+    except OSError:
+        return None
+    return None

@@ -1,0 +1,160 @@
+"""The whole export: bundle contents, atomic replacement, accuracy gate, errors, CLI, engines."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+from onnx import numpy_helper
+
+from plop_export import bundle as bundle_stage
+from plop_export import quantize as quant_stage
+from plop_export import tensorrt as trt_stage
+from plop_export.bundle import read_bundle, sha256_file
+from plop_export.cli import main
+from plop_export.pipeline import export_bundle
+from plop_runtime import spec
+from plop_runtime.errors import AccuracyGateError, CheckpointError
+
+
+@pytest.fixture(scope="module")
+def fp32_bundle(tiny_checkpoint, dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("b") / "full"
+    return export_bundle(tiny_checkpoint, out, eval_data=dataset, progress=False)
+
+
+def test_manifest_fields(fp32_bundle, tiny_checkpoint, tiny_config):
+    manifest, _ = read_bundle(fp32_bundle)
+    assert manifest["format"] == spec.MANIFEST_FORMAT and manifest["schema_version"] == spec.MANIFEST_SCHEMA
+    assert manifest["variant"] == "full" and manifest["outputs_kept"] == list(spec.OUTPUT_NAMES)
+    assert manifest["precision"] == "fp32" and manifest["quantization"] is None
+    assert manifest["config"] == json.loads(json.dumps(tiny_config.to_dict()))
+    assert manifest["inputs"] == json.loads(json.dumps(spec.io_description(spec.INPUT_NAMES, tiny_config, outputs=False)))
+    assert manifest["source_checkpoint"]["sha256"] == sha256_file(tiny_checkpoint)
+    assert manifest["source_checkpoint"]["name"] == tiny_checkpoint.name
+    reports = manifest["reports"]
+    assert reports["parity"]["fp32"]["passed"] and reports["parity"]["fp32"]["cases"][0] == "4 real samples"
+    assert reports["accuracy"]["split"] == "test" and reports["accuracy"]["passed"]
+    assert reports["prune"]["params_before"] == reports["prune"]["params_after"] > 0
+    assert set(manifest["tools"]) >= {"torch", "onnx", "onnxruntime", "polygraphy", "plop_deploy"}
+    assert manifest["opset"] == 17 and manifest["created"].endswith("+00:00")
+
+
+def test_embedded_manifest_and_hash(fp32_bundle):
+    manifest, embedded = read_bundle(fp32_bundle)
+    model_file = fp32_bundle / "model.onnx"
+    assert manifest["files"]["model"]["sha256"] == sha256_file(model_file)
+    assert manifest["files"]["model"]["bytes"] == model_file.stat().st_size
+    expected = json.loads(json.dumps(manifest))
+    del expected["files"]["model"]["sha256"], expected["files"]["model"]["bytes"]
+    assert embedded == expected
+    assert sorted(os.listdir(fp32_bundle)) == ["model.onnx", "plop.json"]
+
+
+def test_bundle_loads_in_runtime_and_onnxruntime(fp32_bundle, tiny_model):
+    from plop_runtime.bundle import load_bundle
+
+    b = load_bundle(fp32_bundle)
+    assert b.variant == "full" and b.output_names == spec.OUTPUT_NAMES
+    session = ort.InferenceSession(b.model_bytes, providers=["CPUExecutionProvider"])
+    feeds = {k: v.numpy() for k, v in tiny_model.example_inputs(batch=1, neighbours=1).items()}
+    out = session.run(["ego_pi"], feeds)[0]
+    assert out.shape == (1, 12) and np.allclose(out.sum(-1), 1.0, atol=1e-5)
+
+
+def test_bundle_loads_in_openvino(fp32_bundle, tiny_model):
+    ov = pytest.importorskip("openvino")
+    core = ov.Core()
+    compiled = core.compile_model(core.read_model(str(fp32_bundle / "model.onnx")), "CPU")
+    feeds = {k: v.numpy() for k, v in tiny_model.example_inputs(batch=1, neighbours=3).items()}
+    result = compiled(feeds)
+    assert tuple(result[compiled.output("nbr_pi")].shape) == (1, 3, 12)
+
+
+def test_failed_export_leaves_previous_bundle_intact(fp32_bundle, tiny_checkpoint, monkeypatch):
+    before = {p.name: p.read_bytes() for p in fp32_bundle.iterdir()}
+
+    def crash(path, text):
+        raise KeyboardInterrupt("simulated crash while writing plop.json")
+
+    monkeypatch.setattr(bundle_stage, "_write_text", crash)
+    with pytest.raises(KeyboardInterrupt):
+        export_bundle(tiny_checkpoint, fp32_bundle, variant="ego-only", progress=False)
+    assert {p.name: p.read_bytes() for p in fp32_bundle.iterdir()} == before
+    assert [p.name for p in fp32_bundle.parent.iterdir()] == [fp32_bundle.name]  # no temp folders left
+
+
+def test_int8_bundle_replaces_atomically_and_records_quantisation(tiny_checkpoint, dataset, tmp_path):
+    out = tmp_path / "ego"
+    export_bundle(tiny_checkpoint, out, variant="ego-only", progress=False)
+    first = sha256_file(out / "model.onnx")
+    export_bundle(tiny_checkpoint, out, variant="ego-only", precision="int8", calib_data=dataset,
+                  calib_samples=4, max_accuracy_loss=0.5, progress=False)
+    manifest, embedded = read_bundle(out)
+    assert manifest["precision"] == "int8" and sha256_file(out / "model.onnx") != first
+    q = manifest["quantization"]
+    assert q["recipe"] == "static-qdq" and q["calib_samples"] == 4 and q["nodes_excluded"]
+    assert q["heads"]["chosen"] in ("float", "int8")
+    assert manifest["reports"]["parity"]["int8"]["outputs"]["ego_coef"]["p99_abs"] >= 0
+    assert manifest["reports"]["accuracy"]["split"] == "test"
+    assert embedded["quantization"] == q
+    assert [i["name"] for i in manifest["inputs"]] == ["image", "bev", "ego_past", "command"]
+
+
+def test_accuracy_gate_fails_a_damaged_int8_model(tiny_model, tiny_config, tmp_path, monkeypatch, make_samples):
+    real = quant_stage.quantize
+
+    def damaged(fp32_path, out_path, config, **kw):
+        result = real(fp32_path, out_path, config, **kw)
+        model = onnx.load(str(out_path))
+        producer = next(n for n in model.graph.node if "ego_coef" in n.output)
+        producer.output[0] = "ego_coef_undamaged"  # a bad quantisation: every coefficient off by 2
+        model.graph.initializer.append(numpy_helper.from_array(np.array(2.0, np.float32), "damage"))
+        model.graph.node.append(onnx.helper.make_node("Add", ["ego_coef_undamaged", "damage"], ["ego_coef"]))
+        onnx.save(model, str(out_path))
+        return result
+
+    monkeypatch.setattr(quant_stage, "quantize", damaged)
+    out = tmp_path / "gate"
+    with pytest.raises(AccuracyGateError, match=r"ego_minADE rises from .* loss > the allowed 2 %; try --calib-method entropy"):
+        export_bundle(tiny_model, out, variant="ego-only", precision="int8", calib_data=make_samples(tiny_config, 4),
+                      calib_samples=4, eval_data=make_samples(tiny_config, count=4, seed=7), progress=False)
+    assert not out.exists()
+
+
+def test_corrupted_checkpoint_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError):
+        export_bundle(bad, tmp_path / "out", progress=False)
+    assert main([str(bad), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+    assert main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_cli_ego_only_with_tensorrt_skip(tiny_checkpoint, tmp_path, capsys, caplog):
+    out = tmp_path / "cli"
+    assert main([str(tiny_checkpoint), "--out", str(out), "--ego-only", "--int8-dynamic", "--tensorrt"]) == 0
+    manifest, _ = read_bundle(out)
+    assert manifest["variant"] == "ego-only" and manifest["quantization"]["recipe"] == "dynamic"
+    assert manifest["reports"]["accuracy"]["skipped"].startswith("no held-out data")
+    assert "TensorRT skipped" in caplog.text
+    assert capsys.readouterr().out.strip() == str(out)
+
+
+def test_tensorrt_skip_path_here():
+    available, reason = trt_stage.availability()
+    if available:
+        pytest.skip("TensorRT and a GPU are present: the skip path cannot be exercised")
+    result = trt_stage.build_engine("model.onnx", "model.plan")
+    assert not result.built and result.reason.startswith("TensorRT skipped: ") and reason in result.reason
+
+
+def test_cli_needs_calibration_for_static_int8(tiny_checkpoint, tmp_path, capsys):
+    assert main([str(tiny_checkpoint), "--out", str(tmp_path / "x"), "--int8", "--quiet"]) == 2
+    assert "--calib DATA" in capsys.readouterr().err
