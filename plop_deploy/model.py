@@ -60,7 +60,12 @@ class ImageCode(nn.Module):
 
 
 class BEVEncoder(nn.Module):
-    """3D convolutions over (C, F, X, Y), each block halving time and space, then an FC code."""
+    """3D convolutions over (C, F, X, Y), then an FC code.
+
+    Each block first halves time and space with a strided 3x3x3 convolution, then refines with a
+    3x3x3 convolution at the reduced size: the full-resolution grid (20 x 121 x 21) is touched by
+    one convolution only, which keeps the encoder cheap to train on a CPU.
+    """
 
     def __init__(self, cfg: PLOPConfig) -> None:
         super().__init__()
@@ -68,8 +73,8 @@ class BEVEncoder(nn.Module):
         cin = cfg.bev_shape[0]
         f, x, y = cfg.bev_shape[1:]
         for cout in cfg.bev_widths:
-            layers += [nn.Conv3d(cin, cout, 3, stride=1, padding=1), nn.ReLU(inplace=True),
-                       nn.Conv3d(cout, cout, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
+            layers += [nn.Conv3d(cin, cout, 3, stride=2, padding=1), nn.ReLU(inplace=True),
+                       nn.Conv3d(cout, cout, 3, stride=1, padding=1), nn.ReLU(inplace=True)]
             cin = cout
             f, x, y = (f + 1) // 2, (x + 1) // 2, (y + 1) // 2
         layers += [nn.Conv3d(cin, cfg.bev_code_channels, 1), nn.ReLU(inplace=True)]

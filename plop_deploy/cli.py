@@ -1,0 +1,150 @@
+"""Console scripts plop-data, plop-train and plop-eval: parse arguments, call one library function.
+
+Every PlopError becomes ``error: <message>`` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from plop_runtime.config import PRESETS, PLOPConfig
+from plop_runtime.errors import PlopError
+
+
+def _config(value: str) -> PLOPConfig:
+    """A preset name or the path of a config JSON."""
+    if value in PRESETS or not Path(value).suffix:
+        return PLOPConfig.preset(value)
+    return PLOPConfig.load(value)
+
+
+def _guard(run: Callable[[argparse.Namespace], None], parser: argparse.ArgumentParser,
+           argv: Sequence[str] | None) -> int:
+    args = parser.parse_args(argv)
+    try:
+        run(args)
+    except PlopError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _train_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plop-train", description="Train PLOP on a dataset directory's samples.")
+    p.add_argument("--data", required=True, help="dataset directory (with samples/ built for the config)")
+    p.add_argument("--config", required=True, help=f"preset ({', '.join(PRESETS)}) or a config JSON file")
+    p.add_argument("--epochs", type=int, required=True)
+    p.add_argument("--out", required=True, help="best checkpoint path; the last goes beside it as *.last.pt")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint beside --out")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=None,
+                   help="default: per preset (paper 1e-5, small and tiny 3e-3, custom 1e-3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _run_train(args: argparse.Namespace) -> None:
+    from .train import train
+
+    result = train(args.data, _config(args.config), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                   out=args.out, resume=args.resume, seed=args.seed, max_steps=args.max_steps,
+                   num_workers=args.workers, progress=not args.no_progress)
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun every rank returns; one prints
+        print(f"trained {result['step']} steps ({result['epoch']} epoch(s)) in {result['seconds']:.1f} s; "
+              f"best {result['best_metric']} = {result['best_score']:.4f} -> {result['best']}")
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    return _guard(_run_train, _train_parser(), argv)
+
+
+def _eval_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plop-eval", description="Score a checkpoint or a predictions file, beside "
+                                                                "the constant-velocity baseline.")
+    p.add_argument("--data", required=True, help="dataset directory")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="a checkpoint written by plop-train")
+    src.add_argument("--predictions", help="a predictions JSON written by plop-predict")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--json", default=None, help="write the full report here")
+    p.add_argument("--plot", default=None, help="write a PNG of predictions here (with --checkpoint)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--workers", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _run_eval(args: argparse.Namespace) -> None:
+    from .evaluate import evaluate, evaluate_predictions, write_report
+
+    if args.predictions:
+        if args.plot:
+            raise PlopError("--plot needs --checkpoint (a predictions file has no sigmas or images to draw)")
+        report = evaluate_predictions(args.predictions, args.data, args.split)
+        if args.json:
+            write_report(args.json, report)
+    else:
+        report = evaluate(args.data, args.checkpoint, split=args.split, batch_size=args.batch_size,
+                          json_out=args.json, plot=args.plot, num_workers=args.workers,
+                          progress=not args.no_progress)
+    print(report["table"])
+    for key in ("json", "plot"):
+        if getattr(args, key):
+            print(f"wrote {getattr(args, key)}")
+
+
+def eval_main(argv: Sequence[str] | None = None) -> int:
+    return _guard(_run_eval, _eval_parser(), argv)
+
+
+def _data_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plop-data", description="Make a dataset directory: drive logs, then samples.")
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("synth", help="synthesise drive logs")
+    s.add_argument("--out", required=True, help="dataset directory to write")
+    s.add_argument("--scenes", type=int, required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--frames", type=int, default=None, help="frames per scene (default: the generator's)")
+    s.add_argument("--no-progress", action="store_true")
+    n = sub.add_parser("nuscenes", help="convert a nuScenes release to drive logs")
+    n.add_argument("--dataroot", required=True)
+    n.add_argument("--version", default="v1.0-mini")
+    n.add_argument("--out", required=True, help="dataset directory to write")
+    b = sub.add_parser("build", help="build training samples from the drive logs")
+    b.add_argument("--data", required=True, help="dataset directory with logs/")
+    b.add_argument("--config", required=True, help=f"preset ({', '.join(PRESETS)}) or a config JSON file")
+    b.add_argument("--stride", type=int, default=None, help="frames between samples (default: the builder's)")
+    b.add_argument("--seed", type=int, default=None, help="scene split seed (default: the builder's)")
+    b.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _run_data(args: argparse.Namespace) -> None:
+    if args.command == "synth":
+        from .data.synth import synthesize
+
+        extra = {} if args.frames is None else {"frames": args.frames}
+        result = synthesize(args.out, args.scenes, args.seed, progress=not args.no_progress, **extra)
+    elif args.command == "nuscenes":
+        from .data.nuscenes import convert_nuscenes
+
+        result = convert_nuscenes(args.dataroot, args.version, args.out)
+    else:
+        from .data.build import build_samples
+
+        extra = {k: v for k, v in (("stride", args.stride), ("seed", args.seed)) if v is not None}
+        result = build_samples(args.data, _config(args.config), progress=not args.no_progress, **extra)
+    if result is not None:
+        print(json.dumps(result, indent=2, default=str))
+
+
+def data_main(argv: Sequence[str] | None = None) -> int:
+    return _guard(_run_data, _data_parser(), argv)

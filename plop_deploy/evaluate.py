@@ -1,0 +1,240 @@
+"""Score a checkpoint (or a predictions file) on a dataset split, beside the constant-velocity baseline.
+
+The report holds every metric of ``plop_runtime.metrics`` for ego and neighbours separately, for
+the model and for constant velocity, overall and by number of agents in the scene, and a text
+table of the headline ones.
+
+Predictions file (what ``plop-predict`` writes and :func:`evaluate_predictions` reads): a JSON list,
+one entry per agent and sample, in the style of a nuScenes prediction submission::
+
+    [{"scene": "scene-0001",          # the scene (drive log) name
+      "frame": 42,                    # the frame index in that drive log at which it predicts ("now")
+      "agent": "ego" | "17",          # "ego" or the neighbour's track id, as a string
+      "probabilities": [K floats],    # mode weights
+      "prediction": [K][T][2]},       # mode means at t = dt .. T dt, metres, in the ego frame at "now":
+     ...]                             #   ego: positions relative to the ego now (the origin);
+                                      #   neighbours: absolute ego-frame positions (NOT relative to
+                                      #   the neighbour), i.e. its current position + its offsets.
+
+Modes may come in any order (they are ranked by probability here) and K may differ from the
+model's; T must be the dataset's horizon. An entry whose (scene, frame, agent) has no ground
+truth in the split is an error; a ground-truth agent without an entry is counted as unscored.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from plop_runtime.config import PLOPConfig
+from plop_runtime.errors import DataError, InputError
+from plop_runtime.spec import INPUT_NAMES
+
+from .checkpoint import load_checkpoint
+from .loss import plop_loss
+from .metrics import TrajectoryEvaluator
+from .model import PLOP
+
+
+# What the samples bake in: a model config must agree on all of it to train or score on them.
+SAMPLE_GEOMETRY = ("horizon", "dt", "ego_past", "nbr_past", "max_neighbours", "commands", "seg_classes",
+                   "bev_frames", "bev_x_range", "bev_y_range", "bev_cell", "bev_capture_margin", "lidar_ground_z",
+                   "image_height", "image_width", "image_mean", "image_std", "gap_fill")
+
+
+def open_split(data_dir: str | Path, split: str, config: PLOPConfig) -> Dataset:
+    """The PLOPDataset of ``split`` built for ``config``'s image size, checked to fit ``config``.
+
+    DataError when the samples were built with preprocessing (SAMPLE_GEOMETRY: BEV grid, past and
+    future lengths, neighbours, image size and normalisation) that the config does not share.
+    """
+    from .data.dataset import PLOPDataset
+
+    dataset = PLOPDataset(data_dir, split, config.image_size)
+    built = dataset.config
+    diff = [f"{name}: samples {getattr(built, name)!r}, config {getattr(config, name)!r}" for name in SAMPLE_GEOMETRY
+            if getattr(built, name) != getattr(config, name)]
+    if diff:
+        raise DataError(f"{data_dir} samples were built with config {dataset.config.name!r}, which does not fit "
+                        f"config {config.name!r} ({'; '.join(diff)}); rebuild them with `plop-data build --config "
+                        f"{config.name}`")
+    return dataset
+
+
+def model_inputs(batch: dict[str, torch.Tensor], device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+    """The six graph inputs of a batch dict (moved to ``device`` if given)."""
+    return {name: batch[name] if device is None else batch[name].to(device) for name in INPUT_NAMES}
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    """Stack sample dicts (tensors or numpy arrays) into a batch dict of tensors."""
+    return torch.utils.data.default_collate(samples)
+
+
+@torch.no_grad()
+def score_dataset(model: PLOP, dataset: Dataset, config: PLOPConfig, *, batch_size: int, num_workers: int = 0,
+                  progress: bool = False, desc: str = "eval") -> tuple[TrajectoryEvaluator, dict[str, float]]:
+    """Run ``model`` over ``dataset``; returns the filled evaluator and the mean losses per sample."""
+    from tqdm import tqdm
+
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    evaluator = TrajectoryEvaluator(config)
+    totals: dict[str, float] = {}
+    seen = 0
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
+    for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
+        outputs = model(**model_inputs(batch, device))
+        batch = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        losses = plop_loss(outputs, batch, config)
+        n = len(batch["command"])
+        for key, value in losses.items():
+            totals[key] = totals.get(key, 0.0) + float(value) * n
+        seen += n
+        evaluator.add_batch(outputs, batch)
+    model.train(was_training)
+    return evaluator, {k: v / max(seen, 1) for k, v in totals.items()}
+
+
+def _strict(value: Any) -> Any:
+    # NaN (a metric over no agent) becomes null: strict JSON readers refuse NaN tokens.
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return None if isinstance(value, float) and value != value else value
+
+
+def write_report(path: str | Path, report: dict) -> Path:
+    """Write a report dict as strict JSON (NaN as null)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_strict(report), indent=2, sort_keys=True, allow_nan=False) + "\n")
+    return path
+
+
+def evaluate(data_dir: str | Path, checkpoint: str | Path, *, split: str = "test", batch_size: int = 16,
+             json_out: str | Path | None = None, plot: str | Path | None = None, num_workers: int = 0,
+             progress: bool = True) -> dict[str, Any]:
+    """Metrics of ``checkpoint`` on ``split`` of the dataset at ``data_dir``, beside constant velocity.
+
+    Returns {"checkpoint", "split", "samples", "step", "metrics": TrajectoryEvaluator.summary(),
+    "loss": mean losses, "table": text}. json_out: write that report as JSON; plot: a PNG grid of
+    predictions (:func:`plop_deploy.plots.plot_samples`).
+    """
+    model, meta = load_checkpoint(checkpoint)
+    config = meta["config"]
+    dataset = open_split(data_dir, split, config)
+    if len(dataset) == 0:
+        raise DataError(f"split {split!r} of {data_dir} has no samples; choose another --split")
+    evaluator, losses = score_dataset(model, dataset, config, batch_size=batch_size, num_workers=num_workers,
+                                      progress=progress, desc=f"eval {split}")
+    report: dict[str, Any] = {"checkpoint": str(checkpoint), "data": str(data_dir), "split": split,
+                              "samples": len(dataset), "step": meta.get("step"), "config": config.name,
+                              "metrics": evaluator.summary(), "loss": losses, "table": evaluator.table()}
+    if json_out is not None:
+        report["json"] = str(write_report(json_out, report))
+    if plot is not None:
+        from .plots import plot_samples
+
+        report["plot"] = str(plot_samples(model, dataset, config, plot))
+    return report
+
+
+TRACK_ID_FIELD = "nbr_track_id"  # (N,) int64 per sample, -1 where no neighbour: matches "agent" entries
+_TRUTH_FIELDS = ("ego_past", "ego_future", "ego_future_mask", "nbr_past", "nbr_mask", "nbr_future",
+                 "nbr_future_mask", "scene", "frame")
+
+
+def _scene_names(data_dir: Path, split: str) -> list[str]:
+    meta_path = data_dir / "dataset.json"
+    try:
+        return list(json.loads(meta_path.read_text())["splits"][split])
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise DataError(f"{meta_path}: cannot read the scene list of split {split!r} ({exc}); "
+                        "rebuild with `plop-data build`") from None
+
+
+def _ground_truth(data_dir: str | Path, split: str) -> tuple[PLOPConfig, dict[tuple[str, int, str], dict], bool]:
+    """(config, truth, has neighbour ids); truth maps (scene, frame, agent) -> {"future" (T, 2) relative
+    to the agent now, "mask" (T,), "past" (P, 2) absolute ego frame, "group": agents in the scene}."""
+    from plop_runtime.samples import SampleReader
+
+    data_dir = Path(data_dir)
+    # Any sample set of the dataset holds the same futures; the image size does not matter here.
+    sets = sorted(p.name for p in (data_dir / "samples").glob("*") if (p / "config.json").is_file())
+    reader = SampleReader(data_dir, split, sets[0] if sets else None)
+    names = _scene_names(data_dir, split)
+    has_ids = TRACK_ID_FIELD in reader.fields
+    fields = list(_TRUTH_FIELDS) + ([TRACK_ID_FIELD] if has_ids else [])
+    table: dict[tuple[str, int, str], dict] = {}
+    for batch in reader.iter_batches(256, fields):
+        for b in range(len(batch["frame"])):
+            scene, frame = names[int(batch["scene"][b])], int(batch["frame"][b])
+            present = batch["nbr_mask"][b] > 0.5  # (N,)
+            group = 1 + int(present.sum())
+            table[(scene, frame, "ego")] = {"future": batch["ego_future"][b].astype(np.float64),
+                                            "mask": batch["ego_future_mask"][b].astype(np.float64),
+                                            "past": batch["ego_past"][b].astype(np.float64), "group": group}
+            for j in np.flatnonzero(present) if has_ids else ():
+                table[(scene, frame, str(int(batch[TRACK_ID_FIELD][b, j])))] = {
+                    "future": batch["nbr_future"][b, j].astype(np.float64),
+                    "mask": batch["nbr_future_mask"][b, j].astype(np.float64),
+                    "past": batch["nbr_past"][b, j].astype(np.float64), "group": group}
+    return reader.config, table, has_ids
+
+
+def evaluate_predictions(predictions_json: str | Path, data_dir: str | Path, split: str = "test") -> dict[str, Any]:
+    """Score a predictions file (layout in the module docstring) against ``split`` of ``data_dir``.
+
+    Returns {"predictions", "split", "entries", "unscored": {"ego", "nbr"}, "metrics", "table"} with the
+    constant-velocity baseline computed on the same agents.
+    """
+    path = Path(predictions_json)
+    try:
+        entries = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(f"predictions file {path} not found") from None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"predictions file {path} is not valid JSON: {exc}") from None
+    if not isinstance(entries, list):
+        raise DataError(f"predictions file {path} must hold a JSON list of entries, found {type(entries).__name__}")
+    config, truth, has_ids = _ground_truth(data_dir, split)
+    evaluator = TrajectoryEvaluator(config)
+    scored: set[tuple[str, int, str]] = set()
+    for i, entry in enumerate(entries):
+        try:
+            key = (str(entry["scene"]), int(entry["frame"]), str(entry["agent"]))
+            prob = np.asarray(entry["probabilities"], np.float64)  # (K,)
+            pred = np.asarray(entry["prediction"], np.float64)  # (K, T, 2)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"{path} entry {i}: expected keys scene, frame, agent, probabilities, prediction "
+                            f"({exc})") from None
+        if key not in truth and key[2] != "ego" and not has_ids:
+            raise DataError(f"{path} entry {i}: neighbour predictions need the samples' {TRACK_ID_FIELD!r} field, "
+                            "which this sample set lacks; rebuild the samples with a plop-deploy that stores it")
+        if key not in truth:
+            raise DataError(f"{path} entry {i}: no ground truth for scene {key[0]!r} frame {key[1]} agent "
+                            f"{key[2]!r} in split {split!r}")
+        if key in scored:
+            raise DataError(f"{path} entry {i}: duplicate prediction for {key}")
+        gt = truth[key]
+        horizon = len(gt["future"])
+        if pred.ndim != 3 or pred.shape[1:] != (horizon, 2) or prob.shape != pred.shape[:1]:
+            raise InputError(f"{path} entry {i}: expected prediction [K][{horizon}][2] and probabilities [K], "
+                             f"got {list(pred.shape)} and {list(prob.shape)}")
+        scored.add(key)
+        origin = gt["past"][-1]  # ego: (0, 0); neighbour: its current ego-frame position
+        evaluator.add_agents("ego" if key[2] == "ego" else "nbr", (pred - origin)[None], prob[None],
+                             gt["future"][None], gt["mask"][None], (gt["past"] - origin)[None],
+                             np.array([gt["group"]]))
+    missing = [k for k, v in truth.items() if k not in scored and v["mask"].any()]
+    return {"predictions": str(path), "data": str(data_dir), "split": split, "entries": len(entries),
+            "unscored": {"ego": sum(k[2] == "ego" for k in missing), "nbr": sum(k[2] != "ego" for k in missing)},
+            "metrics": evaluator.summary(), "table": evaluator.table(model_name="pred")}

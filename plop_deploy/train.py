@@ -1,0 +1,287 @@
+"""Train PLOP: RAdam on the mixture NLL + segmentation loss, validation each epoch, resumable, DDP-ready.
+
+Mini-batches mix segmentation and trajectory samples by construction: the training split is one
+shuffled pool, and within each batch the segmentation cross-entropy applies to the samples that
+carry labels (``has_seg``) and the NLL to every agent with a valid future step. A source without
+labels (nuScenes) trains the trajectories alone; a seg-only sample (future mask all zero) trains
+the decoder alone. No batch is ever split by task.
+
+Under ``torchrun`` (WORLD_SIZE > 1) each process trains on its DistributedSampler shard inside
+DistributedDataParallel (gloo on CPU, NCCL on GPUs); rank 0 alone validates, prints and writes
+checkpoints. Single process otherwise.
+
+Checkpoints: the best so far (lowest validation ego minADE over all K modes) at ``out``; the last
+at ``out.with_suffix(".last.pt")`` after every epoch and when training stops. ``resume=True``
+continues from the last checkpoint: weights, optimizer, step, epoch, the position inside the
+epoch (the shuffle of an epoch depends only on seed and epoch, so the batches already seen are
+skipped) and the torch RNG state.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+
+from plop_runtime.config import PLOPConfig
+from plop_runtime.errors import ConfigMismatchError, DataError, PlopError
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .evaluate import collate, model_inputs, open_split, score_dataset
+from .loss import plop_loss
+from .model import PLOP
+
+# The paper trains the full network with lr 1e-5. The narrow presets, trained for minutes on a CPU,
+# need larger steps: fitting 14 synthetic samples for 30 steps, "small" reached an ego minADE_12 of
+# 2.04 / 1.18 / 0.78 m at lr 1e-3 / 3e-3 / 1e-2 (constant velocity: 1.75 m). 3e-3 is the middle
+# ground until longer runs show 1e-2 stays stable. Custom configs get the conservative 1e-3.
+DEFAULT_LR = {"paper": 1e-5, "small": 3e-3, "tiny": 3e-3}
+FALLBACK_LR = 1e-3
+# The summed NLL of a far-off initial prediction has gradient norms of ~1e4, and RAdam's first
+# steps (before its variance rectification starts) are plain momentum SGD: unclipped, lr 1e-3 blows
+# the weights up to Inf within three steps. Later, small sigmas give rare spikes of the same kind.
+GRAD_CLIP_NORM = 100.0
+
+
+def default_lr(config: PLOPConfig) -> float:
+    """DEFAULT_LR by preset name, FALLBACK_LR for a custom config."""
+    return DEFAULT_LR.get(config.name, FALLBACK_LR)
+
+
+def last_path(out: str | Path) -> Path:
+    """Where the last checkpoint of a run writing its best to ``out`` goes."""
+    return Path(out).with_suffix(".last.pt")
+
+
+class _SkipSampler(Sampler[int]):
+    """The indices of ``base`` after the first ``skip`` (resuming inside an epoch)."""
+
+    def __init__(self, base: Sampler[int], skip: int) -> None:
+        self.base, self.skip = base, skip
+
+    def __iter__(self) -> Iterator[int]:
+        return itertools.islice(iter(self.base), self.skip, None)
+
+    def __len__(self) -> int:
+        return max(0, len(self.base) - self.skip)  # type: ignore[arg-type]
+
+
+class _Dist:
+    """Process group facts; ``enabled`` only under a multi-process launch."""
+
+    def __init__(self) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(self.world)))
+        self.enabled = self.world > 1
+        self.owns_group = False
+        if self.enabled and not dist.is_initialized():
+            dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+            self.owns_group = True
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.enabled:
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.owns_group:
+            dist.destroy_process_group()
+
+
+def _device(d: _Dist) -> torch.device:
+    if torch.cuda.is_available():
+        return torch.device("cuda", d.local_rank % torch.cuda.device_count())
+    return torch.device("cpu")
+
+
+def _set_threads(d: _Dist) -> int:
+    # Processes on one host share its cores; oversubscribed intra-op threads make every one slower.
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads = max(1, cores // max(1, d.local_world))
+    torch.set_num_threads(threads)
+    return threads
+
+
+def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
+               config: PLOPConfig) -> dict[str, float]:
+    """One optimizer step on ``batch`` (tensors already on the model's device); returns the losses."""
+    outputs = net(**model_inputs(batch))
+    losses = plop_loss(outputs, batch, config)
+    optimizer.zero_grad(set_to_none=True)
+    losses["total"].backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), GRAD_CLIP_NORM)
+    optimizer.step()
+    return {k: float(v.detach()) for k, v in losses.items()}
+
+
+def train(data_dir: str | Path, config: PLOPConfig | str, *, epochs: int, batch_size: int, lr: float | None = None,
+          out: str | Path, resume: bool = False, seed: int = 0, max_steps: int | None = None, num_workers: int = 0,
+          progress: bool = True) -> dict[str, Any]:
+    """Train on the "train" split of ``data_dir``, validating on its "val" split; see :func:`train_on_datasets`.
+
+    config: a PLOPConfig or a preset name ("tiny", "small", "paper").
+    """
+    config = PLOPConfig.preset(config) if isinstance(config, str) else config
+    train_set = open_split(data_dir, "train", config)
+    val_set = open_split(data_dir, "val", config)  # may be empty: then the best checkpoint is by train loss
+    return train_on_datasets(train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
+                             resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
+                             progress=progress)
+
+
+def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
+                      batch_size: int, lr: float | None = None, out: str | Path, resume: bool = False, seed: int = 0,
+                      max_steps: int | None = None, num_workers: int = 0, progress: bool = True) -> dict[str, Any]:
+    """Train ``PLOP(config)`` on map-style datasets of sample dicts (the batch layout of plop_deploy.loss).
+
+    epochs: total epochs of the run (a resumed run continues up to it); max_steps: stop after this
+    many optimizer steps in total (counted across resumes). lr None: :func:`default_lr`.
+    Returns {"best", "last", "step", "epoch", "best_score", "best_metric", "history", "parameters",
+    "seconds", "lr", "threads", "world_size"}; history holds one entry per epoch (or partial epoch)
+    with the mean train losses and the validation losses and metrics.
+    """
+    if epochs < 1 or batch_size < 1:
+        raise PlopError(f"epochs and batch_size must be >= 1, got {epochs} and {batch_size}")
+    if len(train_set) == 0:
+        raise DataError("the training split is empty; build samples first (plop-data build)")
+    out = Path(out)
+    lr = default_lr(config) if lr is None else float(lr)
+    d = _Dist()
+    try:
+        return _run(d, train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
+                    resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
+                    progress=progress and d.main)
+    finally:
+        d.close()
+
+
+def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
+         batch_size: int, lr: float, out: Path, resume: bool, seed: int, max_steps: int | None, num_workers: int,
+         progress: bool) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    started = time.perf_counter()
+    threads = _set_threads(d)
+    device = _device(d)
+    torch.manual_seed(seed)
+    model = PLOP(config).to(device)
+    optimizer = torch.optim.RAdam(model.parameters(), lr=lr)
+    step, epoch, in_epoch = 0, 0, 0
+    best_score, history = math.inf, []
+    metric_name = f"val ego minADE_{config.num_modes}" if val_set is not None and len(val_set) else "train loss"
+
+    if resume:
+        source = last_path(out)
+        if not source.is_file():
+            raise PlopError(f"--resume: no last checkpoint at {source}; start without --resume")
+        loaded, meta = load_checkpoint(source, with_optimizer=True)
+        if meta["config"].to_dict() != config.to_dict():
+            raise ConfigMismatchError(f"--resume: {source} was trained with config {meta['config'].name!r}, "
+                                      f"asked for {config.name!r}; use the same config")
+        model.load_state_dict(loaded.state_dict())
+        optimizer.load_state_dict(meta["optimizer"])
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        state = meta["train"]
+        step, epoch, in_epoch = meta["step"], meta["epoch"], state["in_epoch"]
+        if in_epoch and (state["batch_size"], state["world_size"]) != (batch_size, d.world):
+            raise PlopError(f"--resume: {source} stopped inside an epoch with batch size {state['batch_size']} on "
+                            f"{state['world_size']} process(es); resume with the same (asked: {batch_size} on "
+                            f"{d.world}) so the rest of that epoch is the same samples")
+        best_score, history = state["best_score"], list(state["history"])
+        torch.set_rng_state(state["rng_torch"])
+
+    net = DistributedDataParallel(model) if d.enabled else model
+    sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank, shuffle=True, seed=seed)
+    steps_per_epoch = math.ceil(len(sampler) / batch_size)
+
+    def checkpoint(path: Path, metrics: dict[str, Any]) -> None:
+        train_meta = {"in_epoch": in_epoch, "best_score": best_score, "best_metric": metric_name,
+                      "history": history, "rng_torch": torch.get_rng_state(), "lr": lr, "seed": seed,
+                      "batch_size": batch_size, "world_size": d.world}
+        save_checkpoint(path, net, step=step, epoch=epoch, metrics=metrics, train_meta=train_meta,
+                        optimizer=optimizer)
+        if progress:
+            tqdm.write(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) at step {step}")
+
+    stopped = max_steps is not None and step >= max_steps
+    while epoch < epochs and not stopped:
+        sampler.set_epoch(epoch)
+        loader = DataLoader(train_set, batch_size=batch_size, sampler=_SkipSampler(sampler, in_epoch * batch_size),
+                            num_workers=num_workers, collate_fn=collate)
+        sums: dict[str, float] = {}
+        seen = 0
+        net.train()
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", total=steps_per_epoch, initial=in_epoch,
+                   disable=not progress, dynamic_ncols=True)
+        for batch in bar:
+            batch = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+            losses = train_step(net, optimizer, batch, config)
+            step += 1
+            in_epoch += 1
+            seen += 1
+            for key, value in losses.items():
+                sums[key] = sums.get(key, 0.0) + value
+            bar.set_postfix({k: f"{v / seen:.3f}" for k, v in sums.items()}, refresh=False)
+            if max_steps is not None and step >= max_steps:
+                stopped = True
+                break
+        bar.close()
+        if in_epoch >= steps_per_epoch:
+            epoch, in_epoch = epoch + 1, 0
+        record: dict[str, Any] = {"epoch": epoch, "step": step, "train": {k: v / max(seen, 1) for k, v in sums.items()}}
+        if d.main:
+            score = record["train"].get("total", math.inf)
+            if val_set is not None and len(val_set):
+                evaluator, val_losses = score_dataset(model, val_set, config, batch_size=batch_size,
+                                                      num_workers=num_workers, progress=progress, desc="val")
+                summary = evaluator.summary()
+                record["val"] = {"loss": val_losses, "ego": summary["ego"]["model"], "nbr": summary["nbr"]["model"],
+                                 "ego_cv": summary["ego"]["cv"], "nbr_cv": summary["nbr"]["cv"]}
+                score = summary["ego"]["model"][f"minADE_{config.num_modes}"]
+            record["score"] = score
+            history.append(record)
+            if progress:
+                tqdm.write(_epoch_line(record, config))
+            improved = score < best_score
+            if improved:
+                best_score = score
+            metrics = {"score": score, "metric": metric_name, **{k: v for k, v in record.items() if k != "score"}}
+            if improved:
+                checkpoint(out, metrics)
+            checkpoint(last_path(out), metrics)
+        d.barrier()
+
+    if d.main and not out.is_file() and last_path(out).is_file():
+        # A NaN score (a validation split without any scored ego) never improves: keep `out` usable.
+        checkpoint(out, {"metric": metric_name})
+    d.barrier()
+    return {"best": str(out), "last": str(last_path(out)), "step": step, "epoch": epoch, "best_score": best_score,
+            "best_metric": metric_name, "history": history, "parameters": model.num_parameters(),
+            "seconds": time.perf_counter() - started, "lr": lr, "threads": threads, "world_size": d.world}
+
+
+def _epoch_line(record: dict[str, Any], config: PLOPConfig) -> str:
+    k = config.num_modes
+    parts = [f"epoch {record['epoch']} step {record['step']}",
+             "train " + " ".join(f"{n}={v:.3f}" for n, v in record["train"].items())]
+    if "val" in record:
+        for who in ("ego", "nbr"):
+            m, cv = record["val"][who], record["val"][f"{who}_cv"]
+            parts.append(f"val {who} minADE_{k}={m[f'minADE_{k}']:.3f} minFDE_{k}={m[f'minFDE_{k}']:.3f} "
+                         f"MR_{k}={m[f'MR_{k}']:.3f} (CV ADE {cv['minADE_1']:.3f} FDE {cv['minFDE_1']:.3f} "
+                         f"MR {cv['MR_1']:.3f})")
+    return " | ".join(parts)

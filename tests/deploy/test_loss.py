@@ -1,0 +1,164 @@
+"""plop_loss against hand-computed values: one mode, two modes, masks, alpha, segmentation."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from plop_deploy.loss import mixture_nll, plop_loss, segmentation_ce
+from plop_deploy.model import PLOP
+from plop_runtime.config import PLOPConfig
+
+C = 0.5 * math.log(2 * math.pi)  # -log N(mu | mu, 1)
+# One step per second, mean(t) = a t: every number below is checkable on paper.
+CFG = PLOPConfig.preset("tiny").replace(num_modes=2, horizon=2, degree=1, dt=1.0, alpha_y=3.0, seg_weight=0.5)
+
+
+def _outputs(ego_coef, ego_pi, nbr_coef=None, nbr_pi=None, sigma=1.0, seg_logits=None):
+    ego_coef = torch.tensor(ego_coef, dtype=torch.float32)  # (B, K, 2, 1)
+    b, k = ego_coef.shape[:2]
+    nbr_coef = torch.zeros(b, 0, k, 2, 1) if nbr_coef is None else torch.tensor(nbr_coef, dtype=torch.float32)
+    n = nbr_coef.shape[1]
+    return {"ego_coef": ego_coef, "ego_sigma": torch.full((b, k, 2, 2), sigma), "ego_pi": torch.tensor(ego_pi),
+            "nbr_coef": nbr_coef, "nbr_sigma": torch.full((b, n, k, 2, 2), sigma),
+            "nbr_pi": torch.full((b, n, k), 1.0 / k) if nbr_pi is None else torch.tensor(nbr_pi),
+            "seg_logits": torch.zeros(b, 3, 2, 2) if seg_logits is None else seg_logits}
+
+
+def _batch(ego_future, ego_mask=None, nbr_future=None, nbr_future_mask=None, nbr_mask=None, seg=None, has_seg=None):
+    ego_future = torch.tensor(ego_future, dtype=torch.float32)  # (B, T, 2)
+    b = len(ego_future)
+    nbr_future = torch.zeros(b, 0, 2, 2) if nbr_future is None else torch.tensor(nbr_future, dtype=torch.float32)
+    n = nbr_future.shape[1]
+    return {"ego_future": ego_future,
+            "ego_future_mask": torch.ones(b, 2) if ego_mask is None else torch.tensor(ego_mask, dtype=torch.float32),
+            "nbr_future": nbr_future,
+            "nbr_future_mask": torch.ones(b, n, 2) if nbr_future_mask is None else torch.tensor(nbr_future_mask),
+            "nbr_mask": torch.ones(b, n) if nbr_mask is None else torch.tensor(nbr_mask),
+            "seg": torch.zeros(b, 2, 2, dtype=torch.int64) if seg is None else seg,
+            "has_seg": torch.zeros(b, dtype=torch.bool) if has_seg is None else has_seg}
+
+
+def test_one_mode_hand_computed() -> None:
+    cfg = CFG.replace(num_modes=1)
+    # mean x = t, y = 0; truth x = (1, 3), y = (0, 1): unit errors at t = 2 on both axes.
+    out = _outputs([[[[1.0], [0.0]]]], [[1.0]])
+    loss = plop_loss(out, _batch([[[1.0, 0.0], [3.0, 1.0]]]), cfg)
+    # x: 2 steps of -C, one with -0.5 more; y: the same, times alpha = 3.
+    expected = (2 * C + 0.5) + 3.0 * (2 * C + 0.5)
+    assert loss["ego_nll"].item() == pytest.approx(expected, rel=1e-6)
+    assert loss["nbr_nll"].item() == 0.0 and loss["seg_ce"].item() == 0.0
+    assert loss["total"].item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_sigma_enters_the_density() -> None:
+    cfg = CFG.replace(num_modes=1, alpha_y=1.0)
+    out = _outputs([[[[1.0], [0.0]]]], [[1.0]], sigma=2.0)
+    loss = plop_loss(out, _batch([[[1.0, 0.0], [4.0, 0.0]]]), cfg)
+    # 4 terms of C + log 2; the x error of 2 m at t = 2 adds 0.5 (2 / 2)^2.
+    assert loss["ego_nll"].item() == pytest.approx(4 * (C + math.log(2.0)) + 0.5, rel=1e-6)
+
+
+def test_two_modes_log_sum_exp() -> None:
+    # Mode 0 is exact; mode 1 is off by 1 m in x at both steps (mean x = 2t vs truth t).
+    out = _outputs([[[[1.0], [0.0]], [[2.0], [0.0]]]], [[0.25, 0.75]])
+    loss = plop_loss(out, _batch([[[1.0, 0.0], [2.0, 0.0]]]), CFG)
+    log_l0 = -(2 * C) - 3.0 * (2 * C)
+    log_l1 = log_l0 - 0.5 * (1 + 4)  # errors 1 m at t = 1 and 2 m at t = 2, x only
+    expected = -math.log(0.25 * math.exp(log_l0) + 0.75 * math.exp(log_l1))
+    assert loss["ego_nll"].item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_alpha_weights_the_y_log_density() -> None:
+    # With a pure lateral error the NLL is the x part plus alpha times the y part.
+    out = _outputs([[[[1.0], [0.0]]]], [[1.0]])
+    batch = _batch([[[1.0, 0.5], [2.0, 1.0]]])
+    y_part = 2 * C + 0.5 * (0.25 + 1.0)
+    for alpha in (1.0, 3.0, 0.0):
+        loss = plop_loss(out, batch, CFG.replace(num_modes=1, alpha_y=alpha))
+        assert loss["ego_nll"].item() == pytest.approx(2 * C + alpha * y_part, rel=1e-6), alpha
+
+
+def test_step_mask_and_garbage_in_masked_steps() -> None:
+    cfg = CFG.replace(num_modes=1)
+    out = _outputs([[[[1.0], [0.0]]]], [[1.0]])
+    out["ego_coef"].requires_grad_(True)
+    # Step 2 is missing and holds NaN: only step 1 (exact) counts, and the gradient stays finite.
+    loss = plop_loss(out, _batch([[[1.0, 0.0], [math.nan, math.nan]]], ego_mask=[[1.0, 0.0]]), cfg)
+    assert loss["ego_nll"].item() == pytest.approx(C + 3 * C, rel=1e-6)
+    loss["total"].backward()
+    assert torch.isfinite(out["ego_coef"].grad).all()
+
+
+def test_neighbours_masked_and_normalised_by_valid_agents() -> None:
+    cfg = CFG.replace(num_modes=1, alpha_y=1.0)
+    ego = [[[[1.0], [0.0]]]]
+    # Three neighbour rows: 0 exact, 1 off 1 m in y at both steps, 2 absent with NaN futures.
+    nbr = [[[[[1.0], [0.0]]], [[[1.0], [1.0]]], [[[5.0], [5.0]]]]]
+    out = _outputs(ego, [[1.0]], nbr_coef=nbr, nbr_pi=[[[1.0], [1.0], [1.0]]])
+    future = [[[[1.0, 0.0], [2.0, 0.0]], [[1.0, 0.0], [2.0, 1.0]], [[math.nan] * 2] * 2]]
+    batch = _batch([[[1.0, 0.0], [2.0, 0.0]]], nbr_future=future, nbr_mask=[[1.0, 1.0, 0.0]])
+    loss = plop_loss(out, batch, cfg)
+    exact = 4 * C
+    off = 4 * C + 0.5 * 2  # y errors: 1 m at t = 1 (mean 1 vs 0), 1 m at t = 2 (2 vs 1)
+    assert loss["nbr_nll"].item() == pytest.approx((exact + off) / 2, rel=1e-6)
+    # A present neighbour whose future is entirely missing counts as no agent at all.
+    batch["nbr_future_mask"][0, 1] = 0.0
+    assert plop_loss(out, batch, cfg)["nbr_nll"].item() == pytest.approx(exact, rel=1e-6)
+
+
+def test_ego_normalised_over_samples_with_a_future() -> None:
+    cfg = CFG.replace(num_modes=1, alpha_y=1.0)
+    out = _outputs([[[[1.0], [0.0]]], [[[1.0], [0.0]]]], [[1.0], [1.0]])
+    batch = _batch([[[1.0, 0.0], [2.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]], ego_mask=[[1.0, 1.0], [0.0, 0.0]])
+    assert plop_loss(out, batch, cfg)["ego_nll"].item() == pytest.approx(4 * C, rel=1e-6)
+
+
+def test_pi_clamped_not_minus_infinity() -> None:
+    coef = torch.zeros(1, 2, 2, 1)
+    nll = mixture_nll(coef, torch.ones(1, 2, 2, 2), torch.tensor([[1.0, 0.0]]), torch.zeros(1, 2, 2),
+                      torch.ones(1, 2), dt=1.0, alpha_y=1.0)
+    assert torch.isfinite(nll).all() and nll.item() == pytest.approx(4 * C, rel=1e-6)
+
+
+def test_segmentation_only_on_labelled_samples() -> None:
+    logits = torch.zeros(2, 3, 2, 2)
+    logits[1, 0] = 10.0  # confidently class 0 on sample 1
+    seg = torch.tensor([[[1, 1], [1, 1]], [[2, 2], [2, 2]]])
+    assert segmentation_ce(logits, seg, torch.tensor([False, False])).item() == 0.0
+    # Uniform logits over 3 classes: CE = log 3 wherever the label is.
+    assert segmentation_ce(logits, seg, torch.tensor([True, False])).item() == pytest.approx(math.log(3), rel=1e-6)
+    both = segmentation_ce(logits, seg, torch.tensor([True, True])).item()
+    wrong = -torch.log_softmax(torch.tensor([10.0, 0.0, 0.0]), 0)[2].item()
+    assert both == pytest.approx((math.log(3) + wrong) / 2, rel=1e-6)
+    # Labels of unlabelled samples may be out of range: ignored, not an index error.
+    seg[1] = -1
+    assert segmentation_ce(logits, seg, torch.tensor([True, False])).item() == pytest.approx(math.log(3), rel=1e-6)
+
+
+def test_total_weights_segmentation() -> None:
+    out = _outputs([[[[1.0], [0.0]]]], [[1.0]])
+    batch = _batch([[[1.0, 0.0], [2.0, 0.0]]], has_seg=torch.tensor([True]))
+    loss = plop_loss(out, batch, CFG.replace(num_modes=1))
+    assert loss["seg_ce"].item() == pytest.approx(math.log(3), rel=1e-6)
+    expected = loss["ego_nll"].item() + loss["nbr_nll"].item() + 0.5 * math.log(3)
+    assert loss["total"].item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_every_parameter_gets_a_gradient_without_neighbours_or_labels() -> None:
+    # DistributedDataParallel needs every parameter in the graph of every step.
+    cfg = PLOPConfig.preset("tiny")
+    model = PLOP(cfg)
+    inputs = model.example_inputs(batch=2, neighbours=2)
+    b, t, n = 2, cfg.horizon, 2
+    batch = {**inputs, "ego_future": torch.randn(b, t, 2), "ego_future_mask": torch.ones(b, t),
+             "nbr_future": torch.randn(b, n, t, 2), "nbr_future_mask": torch.zeros(b, n, t),
+             "seg": torch.zeros(b, cfg.image_height, cfg.image_width, dtype=torch.int64),
+             "has_seg": torch.zeros(b, dtype=torch.bool)}
+    loss = plop_loss(model(**inputs), batch, cfg)
+    assert loss["nbr_nll"].item() == 0.0 and loss["seg_ce"].item() == 0.0
+    loss["total"].backward()
+    missing = [name for name, p in model.named_parameters() if p.grad is None]
+    assert not missing

@@ -1,0 +1,131 @@
+"""The PLOP network: shapes, neighbour independence, the paper preset, fx and torch.export tracing."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from plop_deploy.model import PLOP
+from plop_runtime.config import PLOPConfig
+from plop_runtime.spec import OUTPUT_NAMES, OUTPUTS, resolve_shape
+
+TINY = PLOPConfig.preset("tiny")
+
+
+@pytest.fixture(scope="module")
+def model() -> PLOP:
+    torch.manual_seed(0)
+    return PLOP(TINY).eval()
+
+
+def _expected_shape(name: str, batch: int, neighbours: int, config: PLOPConfig) -> tuple[int, ...]:
+    spec = next(s for s in OUTPUTS if s.name == name)
+    dims = {"batch": batch, "neighbours": neighbours}
+    return tuple(dims.get(d, d) for d in resolve_shape(spec, config))
+
+
+@pytest.mark.parametrize("neighbours", [0, 1, TINY.max_neighbours])
+def test_output_shapes(model: PLOP, neighbours: int) -> None:
+    inputs = model.example_inputs(batch=2, neighbours=neighbours)
+    with torch.no_grad():
+        out = model(**inputs)
+    assert tuple(out) == OUTPUT_NAMES
+    for name, value in out.items():
+        assert tuple(value.shape) == _expected_shape(name, 2, neighbours, TINY), name
+        assert torch.isfinite(value).all(), name
+    assert (out["ego_sigma"] >= TINY.sigma_min).all()
+    torch.testing.assert_close(out["ego_pi"].sum(-1), torch.ones(2))
+    if neighbours:
+        torch.testing.assert_close(out["nbr_pi"].sum(-1), torch.ones(2, neighbours))
+
+
+# Neighbour rows go through the LSTM and the head as rows of one (B*N, ...) matrix product; the
+# BLAS kernels block the rows differently for a different row count, so the sums round differently
+# (about 1e-8 observed). The outputs are equal to float rounding, not bitwise: compared within 1e-6.
+NBR_TOL = dict(atol=1e-6, rtol=1e-6)
+
+
+def test_present_neighbours_ignore_absent_rows_and_order(model: PLOP) -> None:
+    base = model.example_inputs(batch=2, neighbours=3, seed=1)
+    base["nbr_mask"] = torch.ones(2, 3)
+    g = torch.Generator().manual_seed(5)
+    junk = 50 * torch.randn(2, 4, TINY.nbr_past, 2, generator=g)
+    padded = dict(base, nbr_past=torch.cat([base["nbr_past"], junk], 1),
+                  nbr_mask=torch.cat([base["nbr_mask"], torch.zeros(2, 4)], 1))
+    perm = torch.tensor([6, 2, 4, 0, 3, 1, 5])
+    shuffled = dict(padded, nbr_past=padded["nbr_past"][:, perm], nbr_mask=padded["nbr_mask"][:, perm])
+    where = torch.argsort(perm)[:3]  # the rows of the three present neighbours after shuffling
+    with torch.no_grad():
+        ref, out_pad, out_shuf = model(**base), model(**padded), model(**shuffled)
+    for name in ("nbr_coef", "nbr_sigma", "nbr_pi"):
+        torch.testing.assert_close(out_pad[name][:, :3], ref[name], **NBR_TOL)
+        torch.testing.assert_close(out_shuf[name][:, where], ref[name], **NBR_TOL)
+    for name in ("ego_coef", "ego_sigma", "ego_pi", "seg_logits"):
+        assert torch.equal(out_pad[name], ref[name]) and torch.equal(out_shuf[name], ref[name]), name
+
+
+def test_absent_neighbour_track_is_ignored(model: PLOP) -> None:
+    inputs = model.example_inputs(batch=1, neighbours=2, seed=2)
+    inputs["nbr_mask"] = torch.tensor([[1.0, 0.0]])
+    other = dict(inputs, nbr_past=inputs["nbr_past"].clone())
+    other["nbr_past"][0, 1] = 1e3  # the absent row's content must not matter
+    with torch.no_grad():
+        a, b = model(**inputs), model(**other)
+    for name in OUTPUT_NAMES:
+        assert torch.equal(a[name], b[name]), name
+
+
+def test_command_selects_its_head(model: PLOP) -> None:
+    inputs = model.example_inputs(batch=1, neighbours=1, seed=3)
+    outs = []
+    with torch.no_grad():
+        for c in range(TINY.num_commands):
+            outs.append(model(**dict(inputs, command=torch.tensor([c])))["ego_coef"])
+    assert not torch.allclose(outs[0], outs[1])
+    head = model.ego_heads[2]
+    with torch.no_grad():
+        img = model.image_code(model.image_encoder(inputs["image"])[-1])
+        coef, _, _ = head(img, model.bev_encoder(inputs["bev"]), model.ego_encoder(inputs["ego_past"]))
+    torch.testing.assert_close(outs[2], coef)
+
+
+def test_paper_preset_forward() -> None:
+    cfg = PLOPConfig.preset("paper")
+    net = PLOP(cfg).eval()
+    # The size a reviewer checks against the README: the paper preset's parameter count.
+    assert net.num_parameters() == 29_265_379
+    with torch.no_grad():
+        out = net(**net.example_inputs(batch=1))
+    for name, value in out.items():
+        assert tuple(value.shape) == _expected_shape(name, 1, cfg.max_neighbours, cfg), name
+        assert torch.isfinite(value).all(), name
+
+
+def test_fx_symbolic_trace(model: PLOP) -> None:
+    traced = torch.fx.symbolic_trace(model)
+    inputs = model.example_inputs(batch=2, neighbours=3, seed=4)
+    with torch.no_grad():
+        ref, out = model(**inputs), traced(**inputs)
+    assert set(out) == set(OUTPUT_NAMES)
+    for name in OUTPUT_NAMES:
+        assert torch.equal(out[name], ref[name]), name
+
+
+# torch's own LSTM assigns _flat_weights while exporting; the warning is about torch internals.
+@pytest.mark.filterwarnings("ignore:The tensor attributes.*were assigned during export")
+def test_torch_export_dynamic_batch_and_neighbours(model: PLOP) -> None:
+    from torch.export import Dim, export
+
+    batch = Dim("batch", min=1, max=64)
+    nbr = Dim("neighbours", min=1, max=TINY.max_neighbours)
+    dynamic = {"image": {0: batch}, "bev": {0: batch}, "ego_past": {0: batch}, "command": {0: batch},
+               "nbr_past": {0: batch, 1: nbr}, "nbr_mask": {0: batch, 1: nbr}}
+    program = export(model, (), kwargs=model.example_inputs(batch=2, neighbours=3), dynamic_shapes=dynamic)
+    exported = program.module()
+    for b, n in [(1, 1), (3, 5), (2, TINY.max_neighbours)]:
+        inputs = model.example_inputs(batch=b, neighbours=n, seed=b + n)
+        with torch.no_grad():
+            ref, out = model(**inputs), exported(**inputs)
+        for name in OUTPUT_NAMES:
+            assert out[name].shape == ref[name].shape, name
+            torch.testing.assert_close(out[name], ref[name], atol=1e-6, rtol=1e-6)

@@ -1,0 +1,213 @@
+"""Training: the loss falls on a fixed batch, resume continues exactly, a two-process DDP run works."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from torch.utils.data import Dataset
+
+from plop_deploy.checkpoint import load_checkpoint
+from plop_deploy.evaluate import collate, model_inputs
+from plop_deploy.model import PLOP
+from plop_deploy.train import DEFAULT_LR, default_lr, last_path, train, train_on_datasets, train_step
+from plop_runtime.config import PLOPConfig
+from plop_runtime.errors import DataError, PlopError
+
+TINY = PLOPConfig.preset("tiny")
+
+
+class SyntheticSet(Dataset):
+    """Samples in the training-batch layout: agents keep their velocity; half the samples carry labels.
+
+    Deterministic per index, so two runs see identical data.
+    """
+
+    def __init__(self, size: int, config: PLOPConfig = TINY, seed: int = 0, neighbours: int = 3) -> None:
+        self.size, self.cfg, self.seed, self.n = size, config, seed, neighbours
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        cfg, n = self.cfg, self.n
+        g = torch.Generator().manual_seed(self.seed * 10_000 + i)
+        past_t = cfg.dt * torch.arange(-(cfg.ego_past - 1), 1, dtype=torch.float32)  # (P,)
+        fut_t = cfg.dt * torch.arange(1, cfg.horizon + 1, dtype=torch.float32)  # (T,)
+        v = torch.tensor([5.0, 0.0]) + torch.randn(2, generator=g) * torch.tensor([3.0, 0.5])  # m/s
+        nbr_v = torch.randn(n, 2, generator=g) * 3  # (N, 2)
+        nbr_pos = torch.randn(n, 2, generator=g) * 10  # (N, 2)
+        nbr_t = past_t[-cfg.nbr_past:]
+        mask = torch.zeros(n)
+        mask[: 1 + i % n] = 1.0
+        labels = torch.zeros(cfg.image_height, cfg.image_width, dtype=torch.int64)
+        labels[cfg.image_height // 2:] = 5  # road below the horizon: learnable, unlike noise
+        return {
+            "image": torch.randn(3, cfg.image_height, cfg.image_width, generator=g),
+            "bev": torch.rand(*cfg.bev_shape, generator=g),
+            "ego_past": past_t[:, None] * v,  # (P, 2)
+            "command": torch.tensor(i % cfg.num_commands),
+            "nbr_past": (nbr_pos[:, None] + nbr_t[None, :, None] * nbr_v[:, None]) * mask[:, None, None],
+            "nbr_mask": mask,
+            "ego_future": fut_t[:, None] * v,  # (T, 2)
+            "ego_future_mask": torch.ones(cfg.horizon),
+            "nbr_future": fut_t[None, :, None] * nbr_v[:, None] * mask[:, None, None],  # (N, T, 2)
+            "nbr_future_mask": mask[:, None].expand(n, cfg.horizon).clone(),
+            "seg": labels,
+            "has_seg": torch.tensor(i % 2 == 0),
+            "scene": torch.tensor(0),
+        }
+
+
+def test_default_lr_per_preset() -> None:
+    assert default_lr(PLOPConfig.preset("paper")) == 1e-5 == DEFAULT_LR["paper"]
+    assert default_lr(TINY) == 3e-3 == default_lr(PLOPConfig.preset("small"))
+    assert default_lr(TINY.replace(name="custom")) == 1e-3
+
+
+def test_steps_lower_the_loss_on_a_fixed_batch() -> None:
+    torch.manual_seed(0)
+    model = PLOP(TINY)
+    batch = collate([SyntheticSet(2)[i] for i in range(2)])
+    opt = torch.optim.RAdam(model.parameters(), lr=1e-3)
+    losses = [train_step(model, opt, batch, TINY) for _ in range(8)]
+    assert all(math.isfinite(v) for step in losses for v in step.values())
+    assert losses[-1]["total"] < 0.85 * losses[0]["total"]
+    for part in ("ego_nll", "nbr_nll", "seg_ce"):
+        assert losses[-1][part] < losses[0][part], part
+
+
+def _run(tmp: Path, **kw):
+    base = dict(epochs=2, batch_size=2, lr=1e-3, out=tmp / "model.pt", seed=1, progress=False)
+    return train_on_datasets(SyntheticSet(4), SyntheticSet(2, seed=9), TINY, **(base | kw))
+
+
+def test_train_writes_best_and_last_with_metrics(tmp_path: Path) -> None:
+    result = _run(tmp_path, epochs=1)
+    assert result["step"] == 2 and result["epoch"] == 1 and result["world_size"] == 1
+    assert Path(result["best"]).is_file() and Path(result["last"]) == last_path(tmp_path / "model.pt")
+    assert last_path(tmp_path / "model.pt").name == "model.last.pt"
+    record = result["history"][-1]
+    for who in ("ego", "nbr"):
+        for metric in (f"minADE_{TINY.num_modes}", f"minFDE_{TINY.num_modes}", f"MR_{TINY.num_modes}"):
+            assert metric in record["val"][who]
+    assert record["score"] == record["val"]["ego"][f"minADE_{TINY.num_modes}"] == result["best_score"]
+    model, meta = load_checkpoint(result["best"])
+    assert meta["step"] == 2 and meta["metrics"]["metric"] == f"val ego minADE_{TINY.num_modes}"
+
+
+def test_resume_continues_from_the_saved_step(tmp_path: Path) -> None:
+    straight = _run(tmp_path / "a")  # 2 epochs x 2 steps
+    assert straight["step"] == 4
+    first = _run(tmp_path / "b", max_steps=3)  # stops inside epoch 2
+    assert first["step"] == 3 and first["epoch"] == 1
+    assert load_checkpoint(last_path(tmp_path / "b" / "model.pt"))[1]["train"]["in_epoch"] == 1
+    with pytest.raises(PlopError, match="stopped inside an epoch with batch size 2"):
+        _run(tmp_path / "b", resume=True, batch_size=1)
+    resumed = _run(tmp_path / "b", resume=True)
+    assert resumed["step"] == 4 and resumed["epoch"] == 2
+    assert [h["step"] for h in resumed["history"]] == [2, 3, 4]
+    a, _ = load_checkpoint(last_path(tmp_path / "a" / "model.pt"))
+    b, _ = load_checkpoint(last_path(tmp_path / "b" / "model.pt"))
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(pa, pb), name
+    with pytest.raises(PlopError, match="no last checkpoint"):
+        _run(tmp_path / "c", resume=True)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    result = train_on_datasets(SyntheticSet(4), SyntheticSet(1, seed=9), TINY, epochs=1, batch_size=1, lr=1e-3,
+                               out=Path(out), seed=0, progress=False)
+    torch.save({"step": result["step"], "world": result["world_size"], "threads": result["threads"]},
+               f"{out}.rank{rank}")
+
+
+def test_two_process_ddp_gloo(tmp_path: Path) -> None:
+    out = tmp_path / "ddp.pt"
+    mp.spawn(_ddp_worker, args=(2, _free_port(), str(out)), nprocs=2, join=True)
+    ranks = [torch.load(f"{out}.rank{r}", weights_only=True) for r in range(2)]
+    # 4 samples over 2 ranks, batch 1: 2 steps each, in lock step.
+    assert [r["step"] for r in ranks] == [2, 2] and [r["world"] for r in ranks] == [2, 2]
+    model, meta = load_checkpoint(out)
+    assert meta["step"] == 2 and meta["train"]["world_size"] == 2
+    assert last_path(out).is_file()
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from plop_deploy.data.build import build_samples
+    from plop_deploy.data.synth import synthesize
+
+    root = tmp_path_factory.mktemp("synth")
+    synthesize(root, 3, 0, frames=80, camera_size=(224, 128), progress=False)
+    build_samples(root, TINY, progress=False)
+    return root
+
+
+def test_train_and_evaluate_on_a_synthetic_dataset(dataset_dir: Path, tmp_path: Path) -> None:
+    from plop_deploy.data.dataset import PLOPDataset
+    from plop_deploy.evaluate import evaluate, evaluate_predictions
+    from plop_runtime.metrics import means_from_coef
+
+    ckpt = tmp_path / "m.pt"
+    result = train(dataset_dir, "tiny", epochs=1, batch_size=4, out=ckpt, max_steps=2, progress=False)
+    assert result["step"] == 2 and result["lr"] == 3e-3 and ckpt.is_file()
+    report = evaluate(dataset_dir, ckpt, split="test", batch_size=4, json_out=tmp_path / "r.json",
+                      plot=tmp_path / "p.png", progress=False)
+    assert report["samples"] > 0 and (tmp_path / "p.png").stat().st_size > 10_000
+    saved = json.loads((tmp_path / "r.json").read_text())
+    assert saved["metrics"]["ego"]["model"]["count"] == report["samples"]
+    assert "ego PLOP" in report["table"] and "ego CV" in report["table"]
+
+    # The model's own ego predictions, written in the documented predictions layout, score the same.
+    model, _ = load_checkpoint(ckpt)
+    test_set = PLOPDataset(dataset_dir, "test", TINY.image_size)
+    names = json.loads((dataset_dir / "dataset.json").read_text())["splits"]["test"]
+    entries = []
+    for i in range(len(test_set)):
+        batch = collate([test_set[i]])
+        with torch.no_grad():
+            out = model(**model_inputs(batch))
+        means = means_from_coef(out["ego_coef"][0].double().numpy(), TINY.horizon, TINY.dt)  # (K, T, 2)
+        entries.append({"scene": names[int(batch["scene"][0])], "frame": int(batch["frame"][0]), "agent": "ego",
+                        "probabilities": out["ego_pi"][0].tolist(), "prediction": means.tolist()})
+    pred = tmp_path / "pred.json"
+    pred.write_text(json.dumps(entries))
+    scored = evaluate_predictions(pred, dataset_dir, "test")
+    assert scored["entries"] == len(entries) and scored["unscored"]["ego"] == 0
+    for metric in ("minADE_12", "minFDE_5", "MR_1", "weightFDE", "minADE_12_y"):
+        assert scored["metrics"]["ego"]["model"][metric] == pytest.approx(report["metrics"]["ego"]["model"][metric],
+                                                                           rel=1e-5, abs=1e-6), metric
+    assert scored["metrics"]["ego"]["cv"] == pytest.approx(report["metrics"]["ego"]["cv"], rel=1e-6)
+    entries[0]["frame"] = 10_000
+    pred.write_text(json.dumps(entries))
+    with pytest.raises(DataError, match="no ground truth for scene"):
+        evaluate_predictions(pred, dataset_dir, "test")
+
+
+def test_clis_report_errors_with_status_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from plop_deploy.cli import data_main, eval_main, train_main
+
+    code = train_main(["--data", str(tmp_path / "nothing"), "--config", "tiny", "--epochs", "1",
+                       "--out", str(tmp_path / "m.pt"), "--no-progress"])
+    assert code == 2 and capsys.readouterr().err.startswith("error: ")
+    assert eval_main(["--data", str(tmp_path), "--checkpoint", str(tmp_path / "none.pt")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert train_main(["--data", str(tmp_path), "--config", "huge", "--epochs", "1", "--out", "m.pt"]) == 2
+    assert "unknown preset 'huge'" in capsys.readouterr().err
+    assert data_main(["build", "--data", str(tmp_path), "--config", "tiny", "--no-progress"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")

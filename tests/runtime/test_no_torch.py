@@ -1,0 +1,87 @@
+"""plop_runtime imports with torch (and the toolchain) made unimportable, module by module."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import plop_runtime
+
+PACKAGE_DIR = Path(plop_runtime.__file__).parent
+BLOCKED = ("torch", "plop_deploy", "plop_export")
+
+# Runs in a fresh interpreter: a meta path finder refuses the blocked packages before anything else
+# is imported, then every runtime module is imported and the outcome reported as JSON.
+_CHILD = r"""
+import importlib, importlib.util, json, sys, traceback
+
+BLOCKED = set(sys.argv[1].split(","))
+modules = sys.argv[2].split(",")
+
+
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ImportError(f"{name} is blocked in this test", name=name)
+        return None
+
+
+sys.meta_path.insert(0, Block())
+for name in list(sys.modules):
+    if name.split(".")[0] in BLOCKED:
+        del sys.modules[name]
+
+report = {"blocker_works": False, "ok": [], "skipped": {}, "failed": {}}
+try:
+    import torch  # noqa: F401
+except ImportError:
+    report["blocker_works"] = True
+
+for name in modules:
+    try:
+        importlib.import_module(name)
+        report["ok"].append(name)
+    except ImportError as exc:
+        root = (exc.name or "").split(".")[0]
+        optional_engine = ".engines." in name and root and root not in BLOCKED and root != "plop_runtime"
+        if optional_engine and importlib.util.find_spec(root) is None:
+            report["skipped"][name] = f"optional package {root!r} not installed"
+        else:
+            report["failed"][name] = traceback.format_exc(limit=3)
+    except Exception:
+        report["failed"][name] = traceback.format_exc(limit=3)
+report["leaked"] = sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)
+print(json.dumps(report))
+"""
+
+
+def _runtime_modules() -> list[str]:
+    names = []
+    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+        parts = path.relative_to(PACKAGE_DIR.parent).with_suffix("").parts
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        if "__pycache__" not in parts:
+            names.append(".".join(parts))
+    return names
+
+
+def test_runtime_modules_are_discovered() -> None:
+    names = _runtime_modules()
+    assert names[0] == "plop_runtime" and "plop_runtime.poly" in names and "plop_runtime.metrics" in names
+    assert len(names) >= 10
+
+
+def test_runtime_imports_without_torch() -> None:
+    modules = _runtime_modules()
+    proc = subprocess.run([sys.executable, "-c", _CHILD, ",".join(BLOCKED), ",".join(modules)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["blocker_works"], "the import blocker did not block torch; the test would prove nothing"
+    assert not report["failed"], "\n".join(f"{k}:\n{v}" for k, v in report["failed"].items())
+    assert not report["leaked"], report["leaked"]
+    assert set(report["ok"]) | set(report["skipped"]) == set(modules)
+    assert not any(".engines." not in name for name in report["skipped"])
