@@ -19,13 +19,21 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml runtime/pyproject.toml
 setup: $(VENV)/.installed
 
 all: setup
-	$(BIN)/python -m plop_deploy.pipeline --work $(WORK)
+	BIN=$(BIN) scripts/main_job.sh $(WORK)
 
 test: setup
 	$(BIN)/python -m pytest -q
 
 test-slow: setup
 	$(BIN)/python -m pytest -q -m slow
+
+# The long soak (20,000 streaming steps on the small no-seg INT8 bundle of `make all`).
+soak: setup
+	$(BIN)/plop-soak $(WORK)/bundles/small-noseg-int8 --data $(WORK)/data --steps 20000 --json $(WORK)/soak.json
+
+# The paper-preset benchmark matrix (after `make all`): writes benchmarks/RESULTS.md.
+bench: setup
+	BIN=$(BIN) benchmarks/run_paper.sh $(WORK)
 
 clean:
 	rm -rf $(VENV) $(WORK)

@@ -113,6 +113,7 @@ def _data_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenes", type=int, required=True)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--frames", type=int, default=None, help="frames per scene (default: the generator's)")
+    s.add_argument("--workers", type=int, default=1, help="processes; the output is identical for any count")
     s.add_argument("--no-progress", action="store_true")
     n = sub.add_parser("nuscenes", help="convert a nuScenes release to drive logs")
     n.add_argument("--dataroot", required=True)
@@ -132,7 +133,8 @@ def _run_data(args: argparse.Namespace) -> None:
         from .data.synth import synthesize
 
         extra = {} if args.frames is None else {"frames": args.frames}
-        result = synthesize(args.out, args.scenes, args.seed, progress=not args.no_progress, **extra)
+        result = synthesize(args.out, args.scenes, args.seed, progress=not args.no_progress, workers=args.workers,
+                            **extra)
     elif args.command == "nuscenes":
         from .data.nuscenes import convert_nuscenes
 

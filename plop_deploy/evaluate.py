@@ -5,7 +5,8 @@ the model and for constant velocity, overall and by number of agents in the scen
 table of the headline ones.
 
 Predictions file (what ``plop-predict`` writes and :func:`evaluate_predictions` reads): a JSON list,
-one entry per agent and sample, in the style of a nuScenes prediction submission::
+one entry per agent and sample, in the style of a nuScenes prediction submission, either bare or
+as the ``"predictions"`` list of a ``{"format": "plop-predictions", ...}`` object (plop-predict's form)::
 
     [{"scene": "scene-0001",          # the scene (drive log) name
       "frame": 42,                    # the frame index in that drive log at which it predicts ("now")
@@ -203,8 +204,11 @@ def evaluate_predictions(predictions_json: str | Path, data_dir: str | Path, spl
         raise DataError(f"predictions file {path} not found") from None
     except json.JSONDecodeError as exc:
         raise DataError(f"predictions file {path} is not valid JSON: {exc}") from None
+    if isinstance(entries, dict) and entries.get("format") == "plop-predictions":
+        entries = entries.get("predictions")  # the plop-predict wrapper: bundle, engine, then the entries
     if not isinstance(entries, list):
-        raise DataError(f"predictions file {path} must hold a JSON list of entries, found {type(entries).__name__}")
+        raise DataError(f"predictions file {path} must hold a JSON list of entries (or a plop-predictions object), "
+                        f"found {type(entries).__name__}")
     config, truth, has_ids = _ground_truth(data_dir, split)
     evaluator = TrajectoryEvaluator(config)
     scored: set[tuple[str, int, str]] = set()

@@ -1,8 +1,9 @@
 """Stage 5: write the deployment bundle (model.onnx + plop.json), atomically.
 
 The bundle is assembled in a temporary folder next to the target and moved into place with
-``os.replace``; an existing bundle is first moved aside and removed only after the new one is in
-place (restored if the move fails), so an interrupted export never leaves a half-written bundle
+``os.replace``; an existing bundle is swapped with it in one atomic step (Linux renameat2
+RENAME_EXCHANGE) or, where the OS cannot, first moved aside and removed only after the new one is
+in place (restored if the move fails), so an interrupted export never leaves a half-written bundle
 where a good one was.
 
 The manifest is embedded in the ONNX ``metadata_props`` under ``ONNX_METADATA_KEY`` before the
@@ -16,12 +17,14 @@ here is the small reader the export tests use.
 from __future__ import annotations
 
 import copy
+import ctypes
 import datetime
 import hashlib
 import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -171,9 +174,32 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two folders in one atomic step with Linux renameat2(RENAME_EXCHANGE); False where unsupported.
+
+    With it, a crash at any instant leaves ``b`` holding either the old or the new bundle; the
+    two-rename fallback below has a short window where ``b`` is missing (the old bundle then sits
+    in a ``.<name>.old-*`` folder beside it).
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # no glibc >= 2.28
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
 def _swap_into_place(tmp: Path, out: Path) -> None:
-    """Move ``tmp`` to ``out``; an existing ``out`` is moved aside first and removed last."""
+    """Move ``tmp`` to ``out``; an existing ``out`` is swapped atomically where the OS can, else moved
+    aside first and removed last."""
     old = None
+    if out.is_dir() and _exchange(tmp, out):
+        _fsync_dir(out.parent)
+        shutil.rmtree(tmp, ignore_errors=True)  # tmp now holds the previous bundle
+        return
     if out.exists():
         old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
         old.rmdir()

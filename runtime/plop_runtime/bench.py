@@ -203,10 +203,16 @@ def _run_isolated(case: dict[str, Any]) -> dict[str, Any]:
 def run_bench(settings: BenchSettings, progress: bool = True) -> dict[str, Any]:
     """Run every case and return the report (machine, versions, settings, results, ratios)."""
     cases = []
+    torch_variants: set[str] = set()  # the torch references run once per variant, not once per bundle
     for bundle in settings.bundles:
-        if not (Path(bundle) / "plop.json").is_file():
+        manifest = Path(bundle) / "plop.json"
+        if not manifest.is_file():
             raise ConfigError(f"{bundle} is not a bundle folder (no plop.json); make one with plop-export")
-        engines = list(settings.engines) + (list(TORCH_ENGINES) if settings.vs_torch else [])
+        engines = list(settings.engines)
+        variant = json.loads(manifest.read_text()).get("variant")
+        if settings.vs_torch and variant not in torch_variants:
+            torch_variants.add(variant)
+            engines += list(TORCH_ENGINES)
         for engine in engines:
             cases.append({"bundle": str(bundle), "engine": engine, "threads": settings.threads,
                           "cores": list(settings.cores) if settings.cores else None, "data": settings.data,

@@ -166,7 +166,12 @@ class PLOPConfig:
         kwargs = {}
         for key, value in data.items():
             kwargs[key] = tuple(value) if isinstance(value, list) else value
-        return cls(**kwargs)
+        try:
+            return cls(**kwargs)
+        except TypeError as exc:
+            # A value of the wrong type (a string where a number goes) fails inside the checks of
+            # __post_init__ as a bare TypeError; callers catch ConfigError (checkpoints, bundles).
+            raise ConfigError(f"config has a value of the wrong type: {exc}") from None
 
     @classmethod
     def from_json(cls, text: str) -> "PLOPConfig":

@@ -32,7 +32,15 @@ from .stream import InputBuilder
 
 
 class Predictor:
-    """Runs a verified bundle on raw frames. Build it with :meth:`from_bundle`."""
+    """Runs a verified bundle on raw frames. Build it with :meth:`from_bundle`.
+
+    Threading: a Predictor is not thread-safe. :meth:`step` mutates the streaming state, the
+    preprocessing reuses its buffers and the runner records its last inference time (and, with
+    ``io_binding=True``, reuses its output buffers). Either give each thread its own Predictor
+    (each has its own engine session; split the cores, e.g. ``threads=1`` each on a 2-core
+    computer), or share one behind a lock held for the whole ``step`` / ``predict`` call. Both are
+    tested to give exactly the single-threaded results (tests/runtime/test_concurrency.py).
+    """
 
     def __init__(self, bundle: Bundle, runner: Runner, color: str = "rgb", deadline_ms: float = 100.0) -> None:
         if not deadline_ms > 0:

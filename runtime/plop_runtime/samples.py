@@ -189,6 +189,15 @@ def _available_keys(dataset: Path) -> list[str]:
     return sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
 
 
+def _recorded_count(dataset: Path, key: str, split: str) -> int | None:
+    """The sample count dataset.json records for this set and split (None where it records none)."""
+    try:
+        meta = json.loads((dataset / "dataset.json").read_text())
+        return int(meta["samples"][key]["count"][split])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 class SampleReader:
     """Read access to one split of one sample set. Arrays are memory-mapped, opened lazily.
 
@@ -221,8 +230,20 @@ class SampleReader:
         if not self.folder.is_dir():
             raise DataError(f"{self.folder}: split {split!r} is missing (a build did not finish?); {BUILD_HINT}")
         self._shard_dirs = sorted(p for p in self.folder.iterdir() if p.is_dir() and p.name.startswith("shard_"))
+        # The writer numbers shards 0, 1, 2, ...: a hole means a shard was lost (a partial copy),
+        # which would otherwise silently shrink the split.
+        names = [d.name for d in self._shard_dirs]
+        expected = [f"shard_{i:05d}" for i in range(len(names))]
+        if names != expected:
+            lost = sorted(set(expected) - set(names)) or sorted(set(names) - set(expected))
+            raise DataError(f"{self.folder}: shards are not numbered 0..{len(names) - 1} (missing or stray: {lost[:3]}); "
+                            f"a shard was lost, re-copy the dataset or {BUILD_HINT}")
         counts = [self._check_meta(d) for d in self._shard_dirs]
         self._offsets = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        recorded = _recorded_count(self.dataset, key, split)
+        if recorded is not None and recorded != int(self._offsets[-1]):
+            raise DataError(f"{self.folder}: dataset.json records {recorded} {split} samples, the shards hold "
+                            f"{int(self._offsets[-1])}; a shard is missing, re-copy the dataset or {BUILD_HINT}")
         self._arrays: list[dict[str, np.ndarray]] | None = None
 
     def _check_meta(self, folder: Path) -> int:

@@ -29,6 +29,9 @@ from .tracks import (TrackFrame, clean_detections, encode_ego_past, encode_nbr_p
 
 T = TypeVar("T")
 
+# m: the largest |x| or |y| of a world ego pose accepted (the Earth's circumference is 4e7 m).
+MAX_WORLD_COORD = 1e9
+
 
 @dataclass
 class Degradations:
@@ -127,6 +130,7 @@ class InputBuilder:
         self.config = config
         self.color = color
         self.with_neighbours = with_neighbours
+        self._forget_after = max(config.bev_frames, config.ego_past, config.nbr_past)  # ticks
         self._cells: _TickRing[tuple[FrameCells, np.ndarray]] = _TickRing(config.bev_frames)
         self._poses: _TickRing[np.ndarray] = _TickRing(config.ego_past)
         self._tracks: _TickRing[TrackFrame] = _TickRing(config.nbr_past)
@@ -177,12 +181,24 @@ class InputBuilder:
         pose = np.asarray(frame.ego_pose, np.float64)
         if pose.shape != (3,) or not np.isfinite(pose).all():
             raise InputError(f"ego_pose must be 3 finite values [x, y, yaw] (world, m, rad), got {pose.tolist()}")
+        # Beyond this the float32 track feeds (differences of world positions) overflow to Inf.
+        if np.abs(pose[:2]).max() > MAX_WORLD_COORD:
+            raise InputError(f"ego_pose position {pose[:2].tolist()} m is beyond +-{MAX_WORLD_COORD:g} m; world "
+                             "poses must be in metres (a map frame, not degrees or millimetres)")
         self.config.command_index(frame.command)
         detections, invalid, duplicates = clean_detections(frame.detections)
         cells, sweep = frame_cells(frame.lidar, detections, self.config)
         resized = None if frame.image is None else resize_image(frame.image, self.config, self.color)
 
-        tick = 0 if self._time is None else next_tick(self._tick, self._time, t, self.config.dt)
+        if self._time is None:
+            tick = 0
+        elif (t - self._time) / self.config.dt > self._forget_after:
+            # Longer than every history window: all history is forgotten either way. Capping the
+            # step keeps ticks small when the clock jumps (nanoseconds given as seconds, say),
+            # where the true count would overflow int64 or be infinite.
+            tick = self._tick + self._forget_after + 1
+        else:
+            tick = next_tick(self._tick, self._time, t, self.config.dt)
         self._tick, self._time = tick, t
         self._seen += 1
         self._command = frame.command

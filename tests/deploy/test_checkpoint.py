@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import random
 import pickle
 import zipfile
 from pathlib import Path
@@ -101,7 +102,7 @@ def test_code_executing_pickle_is_refused(tmp_path: Path, saved: tuple[Path, PLO
 def test_truncated_and_garbage(tmp_path: Path, saved: tuple[Path, PLOP]) -> None:
     blob = saved[0].read_bytes()
     for name, content in [("trunc.pt", blob[: len(blob) // 2]), ("head.pt", blob[:100]), ("empty.pt", b""),
-                          ("garbage.pt", os.urandom(4096)), ("text.pt", b"not a checkpoint\n" * 20)]:
+                          ("garbage.pt", random.Random(0).randbytes(4096)), ("text.pt", b"not a checkpoint\n" * 20)]:
         bad = tmp_path / name
         bad.write_bytes(content)
         with pytest.raises(CheckpointCorruptError, match="truncated or not a checkpoint|corrupt pickle"):

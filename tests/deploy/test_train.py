@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 import torch
-import torch.multiprocessing as mp
 from torch.utils.data import Dataset
 
 from plop_deploy.checkpoint import load_checkpoint
@@ -127,21 +126,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank: int, world: int, port: int, out: str) -> None:
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    result = train_on_datasets(SyntheticSet(4), SyntheticSet(1, seed=9), TINY, epochs=1, batch_size=1, lr=1e-3,
-                               out=Path(out), seed=0, progress=False)
-    torch.save({"step": result["step"], "world": result["world_size"], "threads": result["threads"]},
-               f"{out}.rank{rank}")
+def test_two_process_ddp_gloo(tmp_path: Path, dataset_dir: Path) -> None:
+    """The real plop-train under torchrun: two CPU processes, gloo, in lock step, rank 0 writes."""
+    import subprocess
+    import sys
 
-
-def test_two_process_ddp_gloo(tmp_path: Path) -> None:
+    script = Path(sys.executable).with_name("plop-train")
     out = tmp_path / "ddp.pt"
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(out)), nprocs=2, join=True)
-    ranks = [torch.load(f"{out}.rank{r}", weights_only=True) for r in range(2)]
-    # 4 samples over 2 ranks, batch 1: 2 steps each, in lock step.
-    assert [r["step"] for r in ranks] == [2, 2] and [r["world"] for r in ranks] == [2, 2]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), str(script), "--data", str(dataset_dir), "--config", "tiny",
+           "--epochs", "1", "--batch-size", "2", "--max-steps", "2", "--out", str(out), "--no-progress"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     model, meta = load_checkpoint(out)
     assert meta["step"] == 2 and meta["train"]["world_size"] == 2
     assert last_path(out).is_file()

@@ -144,12 +144,16 @@ def test_ort_cache_hit_tamper_and_fallback(folder, tmp_path, monkeypatch):
         assert not third.cache_hit
     record = json.loads(cached.with_name(cached.name + ".json").read_text())
     assert record["model_sha256"] == b.sha256
-    # Unwritable bundle folder (a file where the cache folder would go): the user cache dir is used.
+    # Unwritable bundle folder (a file where the cache folder would go): no cache, and nothing is
+    # written outside the bundle (a cache elsewhere would be a way around the bundle's hashes).
     shutil.rmtree(copy / ".plop-cache")
     (copy / ".plop-cache").write_text("not a folder")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     with create_runner("onnxruntime", b) as fourth:
-        assert fourth.cache_path.parent == tmp_path / "xdg" / "plop-runtime"
+        assert fourth.cache_path is None and not fourth.cache_hit
+        for k, v in fourth.infer(feeds).items():
+            np.testing.assert_array_equal(v, ref[k])
+    assert not (tmp_path / "xdg").exists()
 
 
 def test_ort_options_io_binding_affinity_spinning(bundle):

@@ -12,9 +12,12 @@ sequential execution, every graph optimisation (ORT_ENABLE_ALL). Options:
 - ``cache``: True (default) keeps the optimised graph next to the bundle in ``.plop-cache/``, named
   by the model sha256, the ORT version and a CPU tag (ORT_ENABLE_ALL output can hold
   hardware-specific layouts), with a sidecar JSON holding that file's own sha256: a cached graph is
-  used only when its recorded hashes match. When the bundle folder is read-only the user cache
-  (``$XDG_CACHE_HOME/plop-runtime`` or ``~/.cache/plop-runtime``) is used; a path picks the folder;
-  False disables it. The cache only saves the optimisation time at start-up.
+  used only when its recorded hashes match. The cache lives inside the bundle folder only, so it
+  is exactly as trusted as the bundle itself (whoever can write there could also rewrite model.onnx
+  and plop.json consistently: hashes detect corruption, they are not signatures, so keep bundles
+  read-only to the vehicle's user). A read-only bundle folder means no cache: the graph is
+  optimised at every start. A path picks another folder (the caller vouches for it); False
+  disables the cache. The cache only saves the optimisation time at start-up.
 - ``io_binding``: bind the outputs to buffers allocated once per shape and reused on every call
   (the arrays returned are then overwritten by the next call: copy what you keep).
 """
@@ -59,11 +62,6 @@ def _cpu_tag() -> str:
     except OSError:
         text += platform.processor()
     return hashlib.sha256(text.encode()).hexdigest()[:10]
-
-
-def user_cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "plop-runtime"
 
 
 class OnnxRuntimeRunner(Runner):
@@ -117,7 +115,8 @@ class OnnxRuntimeRunner(Runner):
             return []
         if self.cache is not True:
             return [Path(self.cache)]
-        return [self.bundle.path / CACHE_FOLDER, user_cache_dir()]
+        # Never a folder outside the bundle by default: a cache there would be a way around its hashes.
+        return [self.bundle.path / CACHE_FOLDER]
 
     def _cache_name(self) -> str:
         return f"{self.bundle.sha256[:16]}-ort{self.ort.__version__}-{_cpu_tag()}.onnx"
