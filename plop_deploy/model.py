@@ -7,7 +7,10 @@ on [BEV code, neighbour code]; a U-Net decoder over the VGG stages for segmentat
 
 Each head emits, per mode k, D polynomial coefficients per axis (scaled so a unit raw output
 moves the agent ``coef_scale`` metres at the horizon), T positive sigmas per axis
-(softplus + ``sigma_min``) and a logit; the weights are the softmax over modes.
+(softplus + ``sigma_min``) and a logit; the weights are the softmax over modes. With the
+constant-velocity prior (``config.velocity_prior_steps``), each agent's current velocity, read off
+its past track, is added to the linear coefficient of every mode: the heads learn the departure from
+constant velocity, and the output is still a polynomial with no constant term.
 
 The forward has no Python control flow on tensor values or on the neighbour count, so torch.fx
 and torch.export trace it and the exporter can prune outputs from the traced graph.
@@ -199,6 +202,17 @@ class PLOP(nn.Module):
         self.nbr_head = MixtureHead((cfg.nbr_hidden, cfg.bev_code), cfg.nbr_fc, cfg)
         self.seg_decoder = SegDecoder(cfg)
         self.register_buffer("command_ids", torch.arange(cfg.num_commands), persistent=False)
+        # Adds a velocity to the linear (last) coefficient: v * e_lin, e_lin = (0, ..., 0, 1).
+        e_lin = torch.zeros(cfg.degree)
+        e_lin[-1] = 1.0
+        self.register_buffer("e_lin", e_lin, persistent=False)
+        self.prior_steps = cfg.velocity_prior_steps
+        self.prior_span_s = max(cfg.velocity_prior_steps, 1) * cfg.dt
+
+    def velocity(self, track: torch.Tensor) -> torch.Tensor:
+        """Mean velocity over the last ``velocity_prior_steps`` steps: track (..., P, 2) -> (..., 2) m/s."""
+        k = self.prior_steps
+        return (track[..., -1, :] - track[..., -1 - k, :]) / self.prior_span_s
 
     def forward(self, image: torch.Tensor, bev: torch.Tensor, ego_past: torch.Tensor, command: torch.Tensor,
                 nbr_past: torch.Tensor, nbr_mask: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -214,6 +228,8 @@ class PLOP(nn.Module):
         pi_all = torch.stack([p for _, _, p in per_cmd], dim=1)  # (B, 4, K)
         onehot = (command[:, None] == self.command_ids[None, :]).to(coef_all.dtype)  # (B, 4)
         ego_coef = torch.einsum("bc,bckad->bkad", onehot, coef_all)  # (B, K, 2, D)
+        if self.prior_steps:
+            ego_coef = ego_coef + self.velocity(ego_past)[:, None, :, None] * self.e_lin  # (B, K, 2, D)
         ego_sigma = torch.einsum("bc,bckat->bkat", onehot, sigma_all)  # (B, K, 2, T)
         ego_pi = torch.einsum("bc,bck->bk", onehot, pi_all)  # (B, K)
 
@@ -221,6 +237,8 @@ class PLOP(nn.Module):
         tracks = torch.where(present, nbr_past, torch.zeros_like(nbr_past))  # (B, N, Pn, 2)
         nbr_code = self.nbr_encoder(tracks.flatten(0, 1)).unflatten(0, tracks.shape[:2])  # (B, N, Hn)
         nbr_coef, nbr_sigma, nbr_pi = self.nbr_head(nbr_code, bev_code[:, None, :])  # (B, N, K, ...)
+        if self.prior_steps:
+            nbr_coef = nbr_coef + self.velocity(tracks)[:, :, None, :, None] * self.e_lin  # (B, N, K, 2, D)
 
         seg_logits = self.seg_decoder(feats)  # (B, classes, H, W)
         return {"ego_coef": ego_coef, "ego_sigma": ego_sigma, "ego_pi": ego_pi,

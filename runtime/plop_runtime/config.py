@@ -73,6 +73,10 @@ class PLOPConfig:
     sigma_min: float = 0.03  # m, floor on every sigma
     coef_scale: float = 10.0  # m reached at the horizon by a unit raw coefficient
     track_scale: float = 10.0  # m, tracks are divided by it before the LSTMs
+    # Constant-velocity prior: each agent's mean polynomial gets v0 * t added, v0 the mean velocity
+    # over the last `velocity_prior_steps` steps of its past track (0 disables). The heads then learn
+    # departures from constant velocity; the output is still a degree-D polynomial with no constant.
+    velocity_prior_steps: int = 5
     # Loss.
     alpha_y: float = 3.0
     seg_weight: float = 1.0
@@ -101,6 +105,8 @@ class PLOPConfig:
         need(self.image_height >= 32 and self.image_width >= 32, "image must be at least 32x32 (5 poolings)")
         need(len(self.image_mean) == 3 and len(self.image_std) == 3 and min(self.image_std) > 0, "image_mean/std need 3 values, std > 0")
         need(self.sigma_min > 0, "sigma_min must be > 0")
+        need(0 <= self.velocity_prior_steps < min(self.ego_past, self.nbr_past),
+             f"velocity_prior_steps must be in 0..{min(self.ego_past, self.nbr_past) - 1}, got {self.velocity_prior_steps}")
         need(self.gap_fill in ("linear", "hold"), f"gap_fill must be 'linear' or 'hold', got {self.gap_fill!r}")
         need(all(w >= 1 for w in self.vgg_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")
 

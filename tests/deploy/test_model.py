@@ -86,6 +86,7 @@ def test_command_selects_its_head(model: PLOP) -> None:
     with torch.no_grad():
         img = model.image_code(model.image_encoder(inputs["image"])[-1])
         coef, _, _ = head(img, model.bev_encoder(inputs["bev"]), model.ego_encoder(inputs["ego_past"]))
+        coef = coef + model.velocity(inputs["ego_past"])[:, None, :, None] * model.e_lin  # the velocity prior
     torch.testing.assert_close(outs[2], coef)
 
 
@@ -129,3 +130,25 @@ def test_torch_export_dynamic_batch_and_neighbours(model: PLOP) -> None:
         for name in OUTPUT_NAMES:
             assert out[name].shape == ref[name].shape, name
             torch.testing.assert_close(out[name], ref[name], atol=1e-6, rtol=1e-6)
+
+
+def test_velocity_prior_makes_zero_heads_constant_velocity() -> None:
+    """With the heads' last layers zeroed, every mode is the constant-velocity extrapolation exactly."""
+    cfg = PLOPConfig.preset("tiny")
+    model = PLOP(cfg).eval()
+    with torch.no_grad():
+        for head in list(model.ego_heads) + [model.nbr_head]:
+            head.out.weight.zero_()
+            head.out.bias.zero_()
+    x = model.example_inputs(2, 3)
+    with torch.no_grad():
+        out = model(**x)
+    k = cfg.velocity_prior_steps
+    v_ego = (x["ego_past"][:, -1] - x["ego_past"][:, -1 - k]) / (k * cfg.dt)  # (B, 2)
+    expected = torch.zeros(2, cfg.num_modes, 2, cfg.degree)
+    expected[..., -1] = v_ego[:, None, :]
+    torch.testing.assert_close(out["ego_coef"], expected)
+    present = x["nbr_mask"] > 0.5  # (B, N)
+    v_nbr = (x["nbr_past"][:, :, -1] - x["nbr_past"][:, :, -1 - k]) / (k * cfg.dt) * present[..., None]
+    torch.testing.assert_close(out["nbr_coef"][..., -1], v_nbr[:, :, None, :].expand(-1, -1, cfg.num_modes, -1))
+    torch.testing.assert_close(out["nbr_coef"][..., :-1], torch.zeros_like(out["nbr_coef"][..., :-1]))
