@@ -10,7 +10,6 @@ deleting the files after verification.)
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -30,14 +29,7 @@ from plop_runtime.errors import (BundleError, EngineError, IntegrityError, Manif
                                  SchemaVersionError, UnsafePathError)
 
 
-def _load_bundle_factory():
-    spec = importlib.util.spec_from_file_location("_plop_runtime_bundle_factory", Path(__file__).with_name("test_bundle.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bundles = _load_bundle_factory()
+import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)
 
 # --- recording file opens --------------------------------------------------------------------------
 

@@ -7,7 +7,6 @@ share the two cores of the test machine fairly and their results are bitwise rep
 
 from __future__ import annotations
 
-import importlib.util
 import threading
 from pathlib import Path
 
@@ -18,14 +17,7 @@ from plop_runtime import Predictor
 from plop_runtime.replay import procedural_drive
 
 
-def _load_bundle_factory():
-    spec = importlib.util.spec_from_file_location("_plop_runtime_bundle_factory", Path(__file__).with_name("test_bundle.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bundles = _load_bundle_factory()
+import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)
 STREAMS = 3
 STEPS = 24
 JOIN_TIMEOUT_S = 120

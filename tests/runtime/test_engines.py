@@ -16,15 +16,7 @@ from plop_runtime.engines import ENGINES, available_engines, create_runner, runn
 from plop_runtime.errors import EngineError, EngineUnavailableError, FeedError
 
 
-def _load_bundle_factory():
-    """tests/runtime/test_bundle.py's make_bundle, loaded by path (works in any pytest import mode)."""
-    spec = importlib.util.spec_from_file_location("_plop_runtime_bundle_factory", Path(__file__).with_name("test_bundle.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bundles = _load_bundle_factory()
+import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)
 HAS_OPENVINO = importlib.util.find_spec("openvino") is not None
 
 

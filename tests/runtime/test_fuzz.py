@@ -14,7 +14,6 @@ detection selection (so it becomes a neighbour row).
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -32,14 +31,7 @@ FUZZ = settings(max_examples=30, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
-def _load_bundle_factory():
-    spec = importlib.util.spec_from_file_location("_plop_runtime_bundle_factory", Path(__file__).with_name("test_bundle.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bundles = _load_bundle_factory()
+import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)
 
 
 @pytest.fixture(scope="module")

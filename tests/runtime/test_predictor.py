@@ -16,15 +16,7 @@ from plop_runtime.frames import Detections, Frame
 from plop_runtime.stream import InputBuilder
 
 
-def _load_bundle_factory():
-    """tests/runtime/test_bundle.py's make_bundle, loaded by path (works in any pytest import mode)."""
-    spec = importlib.util.spec_from_file_location("_plop_runtime_bundle_factory", Path(__file__).with_name("test_bundle.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bundles = _load_bundle_factory()
+import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)
 
 
 def make_frames(n: int = 24, vehicles: int = 3, seed: int = 0, t0: float = 100.0, command: str = "follow",

@@ -8,7 +8,6 @@ documented command ``plop-soak BUNDLE --steps 20000``) is marked ``soak``:
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -19,14 +18,7 @@ from plop_runtime.errors import ConfigError
 from plop_runtime.soak import SoakSettings, cycled, main, process_stats, run_soak
 
 
-def _load_bundle_factory():
-    spec = importlib.util.spec_from_file_location("_plop_runtime_bundle_factory", Path(__file__).with_name("test_bundle.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bundles = _load_bundle_factory()
+import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)
 
 
 @pytest.fixture(scope="module")
