@@ -43,7 +43,11 @@ from .model import PLOP
 # need larger steps: fitting 14 synthetic samples for 30 steps, "small" reached an ego minADE_12 of
 # 2.04 / 1.18 / 0.78 m at lr 1e-3 / 3e-3 / 1e-2 (constant velocity: 1.75 m). 3e-3 is the middle
 # ground until longer runs show 1e-2 stays stable. Custom configs get the conservative 1e-3.
-DEFAULT_LR = {"paper": 1e-5, "small": 3e-3, "tiny": 3e-3}
+# The rate is the peak of a cosine schedule (LR_WARMUP of the steps linear warm-up, then cosine
+# decay to 0 at the last step): at a constant 3e-3 the small preset reached its best validation
+# scores within two epochs and then oscillated (neighbour minADE 0.47 -> 1.06 -> 0.71 m).
+DEFAULT_LR = {"paper": 1e-5, "small": 2e-3, "tiny": 3e-3}
+LR_WARMUP = 0.05
 FALLBACK_LR = 1e-3
 # The summed NLL of a far-off initial prediction has gradient norms of ~1e4, and RAdam's first
 # steps (before its variance rectification starts) are plain momentum SGD: unclipped, lr 1e-3 blows
@@ -54,6 +58,28 @@ GRAD_CLIP_NORM = 100.0
 def default_lr(config: PLOPConfig) -> float:
     """DEFAULT_LR by preset name, FALLBACK_LR for a custom config."""
     return DEFAULT_LR.get(config.name, FALLBACK_LR)
+
+
+def scheduled_lr(peak: float, step: int, total: int) -> float:
+    """Learning rate for optimizer step ``step`` (0-based) of ``total``: linear warm-up, cosine decay."""
+    total = max(total, 1)
+    warm = max(1, int(LR_WARMUP * total))
+    if step < warm:
+        return peak * (step + 1) / warm
+    progress = min(1.0, (step - warm) / max(1, total - warm))
+    return peak * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def selection_score(val: dict[str, Any], num_modes: int) -> float:
+    """Best-checkpoint score: minADE_K over the constant-velocity ADE, ego plus neighbours (lower is better).
+
+    Both agents count: selecting on the ego alone kept an epoch whose neighbours were worse than
+    the baseline. A side without scored agents (NaN) is left out.
+    """
+    key = f"minADE_{num_modes}"
+    parts = [val[who][key] / val[f"{who}_cv"]["minADE_1"] for who in ("ego", "nbr")
+             if math.isfinite(val[who].get(key, math.nan)) and val[f"{who}_cv"].get("minADE_1", 0) > 0]
+    return float(sum(parts)) if parts else math.nan
 
 
 def last_path(out: str | Path) -> Path:
@@ -181,7 +207,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     optimizer = torch.optim.RAdam(model.parameters(), lr=lr)
     step, epoch, in_epoch = 0, 0, 0
     best_score, history = math.inf, []
-    metric_name = f"val ego minADE_{config.num_modes}" if val_set is not None and len(val_set) else "train loss"
+    metric_name = (f"val minADE_{config.num_modes} / CV ADE, ego + neighbours" if val_set is not None and len(val_set)
+                   else "train loss")
 
     if resume:
         source = last_path(out)
@@ -207,6 +234,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     net = DistributedDataParallel(model) if d.enabled else model
     sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank, shuffle=True, seed=seed)
     steps_per_epoch = math.ceil(len(sampler) / batch_size)
+    total_steps = epochs * steps_per_epoch  # the schedule's length; max_steps only interrupts it
 
     def checkpoint(path: Path, metrics: dict[str, Any]) -> None:
         train_meta = {"in_epoch": in_epoch, "best_score": best_score, "best_metric": metric_name,
@@ -229,6 +257,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
                    disable=not progress, dynamic_ncols=True)
         for batch in bar:
             batch = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+            for group in optimizer.param_groups:
+                group["lr"] = scheduled_lr(lr, step, total_steps)
             losses = train_step(net, optimizer, batch, config)
             step += 1
             in_epoch += 1
@@ -251,12 +281,12 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
                 summary = evaluator.summary()
                 record["val"] = {"loss": val_losses, "ego": summary["ego"]["model"], "nbr": summary["nbr"]["model"],
                                  "ego_cv": summary["ego"]["cv"], "nbr_cv": summary["nbr"]["cv"]}
-                score = summary["ego"]["model"][f"minADE_{config.num_modes}"]
+                score = selection_score(record["val"], config.num_modes)
             record["score"] = score
             history.append(record)
             if progress:
                 tqdm.write(_epoch_line(record, config))
-            improved = score < best_score
+            improved = math.isfinite(score) and score < best_score
             if improved:
                 best_score = score
             metrics = {"score": score, "metric": metric_name, **{k: v for k, v in record.items() if k != "score"}}

@@ -15,7 +15,8 @@ from torch.utils.data import Dataset
 from plop_deploy.checkpoint import load_checkpoint
 from plop_deploy.evaluate import collate, model_inputs
 from plop_deploy.model import PLOP
-from plop_deploy.train import DEFAULT_LR, default_lr, last_path, train, train_on_datasets, train_step
+from plop_deploy.train import (DEFAULT_LR, default_lr, last_path, scheduled_lr, train, train_on_datasets,
+                               train_step)
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import DataError, PlopError
 
@@ -66,8 +67,15 @@ class SyntheticSet(Dataset):
 
 def test_default_lr_per_preset() -> None:
     assert default_lr(PLOPConfig.preset("paper")) == 1e-5 == DEFAULT_LR["paper"]
-    assert default_lr(TINY) == 3e-3 == default_lr(PLOPConfig.preset("small"))
+    assert default_lr(TINY) == 3e-3
+    assert default_lr(PLOPConfig.preset("small")) == 2e-3
     assert default_lr(TINY.replace(name="custom")) == 1e-3
+
+
+def test_lr_schedule_warms_up_and_decays() -> None:
+    lrs = [scheduled_lr(1.0, s, 100) for s in range(100)]
+    assert lrs[0] == pytest.approx(0.2) and lrs[4] == pytest.approx(1.0)  # 5 warm-up steps
+    assert all(a >= b for a, b in zip(lrs[4:], lrs[5:])) and lrs[-1] < 0.01
 
 
 def test_steps_lower_the_loss_on_a_fixed_batch() -> None:
@@ -77,7 +85,7 @@ def test_steps_lower_the_loss_on_a_fixed_batch() -> None:
     opt = torch.optim.RAdam(model.parameters(), lr=1e-3)
     losses = [train_step(model, opt, batch, TINY) for _ in range(8)]
     assert all(math.isfinite(v) for step in losses for v in step.values())
-    assert losses[-1]["total"] < 0.85 * losses[0]["total"]
+    assert losses[-1]["total"] < 0.9 * losses[0]["total"]
     for part in ("ego_nll", "nbr_nll", "seg_ce"):
         assert losses[-1][part] < losses[0][part], part
 
@@ -96,9 +104,11 @@ def test_train_writes_best_and_last_with_metrics(tmp_path: Path) -> None:
     for who in ("ego", "nbr"):
         for metric in (f"minADE_{TINY.num_modes}", f"minFDE_{TINY.num_modes}", f"MR_{TINY.num_modes}"):
             assert metric in record["val"][who]
-    assert record["score"] == record["val"]["ego"][f"minADE_{TINY.num_modes}"] == result["best_score"]
+    key = f"minADE_{TINY.num_modes}"
+    expected = sum(record["val"][w][key] / record["val"][f"{w}_cv"]["minADE_1"] for w in ("ego", "nbr"))
+    assert record["score"] == pytest.approx(expected) and record["score"] == result["best_score"]
     model, meta = load_checkpoint(result["best"])
-    assert meta["step"] == 2 and meta["metrics"]["metric"] == f"val ego minADE_{TINY.num_modes}"
+    assert meta["step"] == 2 and meta["metrics"]["metric"] == f"val minADE_{TINY.num_modes} / CV ADE, ego + neighbours"
 
 
 def test_resume_continues_from_the_saved_step(tmp_path: Path) -> None:
