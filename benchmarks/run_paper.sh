@@ -36,6 +36,7 @@ for variant in full no-seg ego-only; do
         $flag --int8 --calib "$DATA" --calib-samples 32 --eval-data "$DATA" --eval-samples 32 --max-accuracy-loss 1000
 done
 
+[ "${SKIP_BENCH:-0}" = "1" ] && { echo "bundles ready in $PAPER/bundles (SKIP_BENCH=1)"; exit 0; }
 echo "=== plop-bench"
 "$BIN/plop-bench" "$PAPER"/bundles/full-fp32 "$PAPER"/bundles/full-int8 "$PAPER"/bundles/no-seg-fp32 \
     "$PAPER"/bundles/no-seg-int8 "$PAPER"/bundles/ego-only-fp32 "$PAPER"/bundles/ego-only-int8 \

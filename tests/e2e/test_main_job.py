@@ -65,8 +65,8 @@ def test_runtime_predictions_score_like_the_model(job):
     r, t = json.loads(runtime_eval.read_text()), json.loads(torch_eval.read_text())
     # The runtime replays the raw logs; the model reads the samples built from the same logs by the
     # same preprocessing: the FP32 bundle must score what the checkpoint scores.
-    r_ade = r["metrics"]["model"]["ego"]["minADE_12"]
-    t_ade = t["metrics"]["model"]["ego"]["minADE_12"]
+    r_ade = r["metrics"]["ego"]["model"]["minADE_12"]
+    t_ade = t["metrics"]["ego"]["model"]["minADE_12"]
     assert abs(r_ade - t_ade) <= 1e-3 * max(1.0, t_ade), (r_ade, t_ade)
 
 
