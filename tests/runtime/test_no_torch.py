@@ -85,3 +85,51 @@ def test_runtime_imports_without_torch() -> None:
     assert not report["leaked"], report["leaked"]
     assert set(report["ok"]) | set(report["skipped"]) == set(modules)
     assert not any(".engines." not in name for name in report["skipped"])
+
+
+_PREDICT = r"""
+import json, sys
+
+BLOCKED = set(sys.argv[1].split(","))
+
+
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ImportError(f"{name} is blocked in this test", name=name)
+        return None
+
+
+sys.meta_path.insert(0, Block())
+try:
+    import torch  # noqa: F401
+    blocked = False
+except ImportError:
+    blocked = True
+import numpy as np
+from plop_runtime import Predictor
+from plop_runtime.replay import procedural_drive
+
+with Predictor.from_bundle(sys.argv[2], threads=1) as predictor:
+    for frame in procedural_drive(22, points=2000, vehicles=4, image_size=(90, 160)):
+        pred = predictor.step(frame)
+means = pred.ego.means
+print(json.dumps({"blocked": blocked, "finite": bool(np.isfinite(means).all()), "modes": int(means.shape[0]),
+                  "neighbours": len(pred.neighbours), "target": list(map(float, pred.target_point(1.0))),
+                  "leaked": sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED)}))
+"""
+
+
+def test_runtime_predicts_without_torch(tmp_path: Path) -> None:
+    """A prediction end to end (bundle check, engine, preprocessing, sampling) with torch unimportable."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    import test_bundle as bundles  # the bundle is made here, where torch is available
+
+    folder = bundles.make_bundle(tmp_path)
+    proc = subprocess.run([sys.executable, "-c", _PREDICT, ",".join(BLOCKED), str(folder)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["blocked"], "the import blocker did not block torch; the test would prove nothing"
+    assert report["finite"] and report["modes"] == 12 and report["neighbours"] == 4, report
+    assert not report["leaked"], report["leaked"]
