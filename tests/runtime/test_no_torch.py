@@ -12,13 +12,12 @@ import plop_runtime
 PACKAGE_DIR = Path(plop_runtime.__file__).parent
 BLOCKED = ("torch", "plop_deploy", "plop_export")
 
-# Runs in a fresh interpreter: a meta path finder refuses the blocked packages before anything else
-# is imported, then every runtime module is imported and the outcome reported as JSON.
-_CHILD = r"""
-import importlib, importlib.util, json, sys, traceback
+# Both child interpreters start with this: a meta path finder refuses the blocked packages before
+# anything else is imported.
+_BLOCKER = r"""
+import sys
 
 BLOCKED = set(sys.argv[1].split(","))
-modules = sys.argv[2].split(",")
 
 
 class Block:
@@ -29,6 +28,13 @@ class Block:
 
 
 sys.meta_path.insert(0, Block())
+"""
+
+# Then every runtime module is imported and the outcome reported as JSON.
+_CHILD = _BLOCKER + r"""
+import importlib, importlib.util, json, traceback
+
+modules = sys.argv[2].split(",")
 for name in list(sys.modules):
     if name.split(".")[0] in BLOCKED:
         del sys.modules[name]
@@ -87,20 +93,8 @@ def test_runtime_imports_without_torch() -> None:
     assert not any(".engines." not in name for name in report["skipped"])
 
 
-_PREDICT = r"""
-import json, sys
-
-BLOCKED = set(sys.argv[1].split(","))
-
-
-class Block:
-    def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in BLOCKED:
-            raise ImportError(f"{name} is blocked in this test", name=name)
-        return None
-
-
-sys.meta_path.insert(0, Block())
+_PREDICT = _BLOCKER + r"""
+import json
 try:
     import torch  # noqa: F401
     blocked = False
