@@ -36,6 +36,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
+from .bench import latency_stats
 from .errors import ConfigError, PlopError
 from .frames import Frame
 
@@ -131,8 +132,8 @@ def _load(settings: SoakSettings) -> list[Frame]:
 
 
 def _percentiles(seconds: np.ndarray) -> dict[str, float]:
-    ms = 1e3 * np.asarray(seconds, np.float64)
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}
+    stats = latency_stats(seconds)
+    return {k: stats[k] for k in ("p50_ms", "p99_ms", "max_ms")}
 
 
 def run_soak(settings: SoakSettings, progress: bool = True,
