@@ -157,6 +157,13 @@ def _save(folder: Path, manifest: dict) -> None:
     (folder / "plop.json").write_text(json.dumps(manifest))
 
 
+def _save_rehashed(folder: Path, manifest: dict) -> None:
+    """Save ``manifest`` with the hash and size of the model.onnx now on disk (a consistent forgery)."""
+    data = (folder / "model.onnx").read_bytes()
+    manifest["files"]["model"].update(sha256=sha256_hex(data), bytes=len(data))
+    _save(folder, manifest)
+
+
 # --- tests ---------------------------------------------------------------------------------------
 
 def test_loads_and_describes(tmp_path):
@@ -267,9 +274,7 @@ def test_onnx_without_embedded_manifest(tmp_path):
     del proto.metadata_props[:]
     onnx.save_model(proto, str(folder / "model.onnx"))
     m = _manifest(folder)
-    data = (folder / "model.onnx").read_bytes()
-    m["files"]["model"].update(sha256=sha256_hex(data), bytes=len(data))
-    _save(folder, m)
+    _save_rehashed(folder, m)
     with pytest.raises(ManifestError, match="carries no embedded manifest"):
         load_bundle(folder)
 
@@ -309,9 +314,7 @@ def _rewrite_locations(folder: Path, location: str, register: bool) -> None:
     embedded = manifest_without_hash(m)
     proto.metadata_props[0].value = json.dumps(embedded)
     onnx.save_model(proto, str(folder / "model.onnx"))
-    data = (folder / "model.onnx").read_bytes()
-    m["files"]["model"].update(sha256=sha256_hex(data), bytes=len(data))
-    _save(folder, m)
+    _save_rehashed(folder, m)
 
 
 @pytest.mark.parametrize("location, pattern", [("../model.onnx.data", r"contains '\.\.'"),
@@ -341,9 +344,7 @@ def test_inconsistent_io_shapes(tmp_path):
     proto = onnx.load(str(folder / "model.onnx"))
     proto.metadata_props[0].value = json.dumps(embedded)
     onnx.save_model(proto, str(folder / "model.onnx"))
-    data = (folder / "model.onnx").read_bytes()
-    m["files"]["model"].update(sha256=sha256_hex(data), bytes=len(data))
-    _save(folder, m)
+    _save_rehashed(folder, m)
     with pytest.raises(ManifestError, match=r"image is float32 \['batch', 3, 10, 10\].*implies float32 \['batch', 3, 64, 112\]"):
         load_bundle(folder)
 
@@ -358,9 +359,7 @@ def test_bundle_from_plop_export_loads(tmp_path):
     other = make_bundle(tmp_path)
     shutil.copy(other / "model.onnx", folder / "model.onnx")
     m = _manifest(folder)
-    data = (folder / "model.onnx").read_bytes()
-    m["files"]["model"].update(sha256=sha256_hex(data), bytes=len(data))
-    _save(folder, m)
+    _save_rehashed(folder, m)
     with pytest.raises(ManifestError, match="manifest from another model"):
         load_bundle(folder)
 
