@@ -237,18 +237,26 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     if not parts:
         return out
     size = nx * ny
-    xs, ys, offsets = [], [], []
-    for k, (cells, pose) in parts:
-        rot, t = relative_pose(pose, current_pose)
-        xs.append(rot[0, 0] * cells.x + rot[0, 1] * cells.y + t[0])
-        ys.append(rot[1, 0] * cells.x + rot[1, 1] * cells.y + t[1])
-        offsets.append(np.full(len(cells), k * size, np.int64))
-    x, y = np.concatenate(xs), np.concatenate(ys)  # (M,) all frames' cells, current ego frame
-    x0, y0, c = config.bev_x_range[0], config.bev_y_range[0], config.bev_cell
-    flat, inside = _cell_index(x, y, x0, y0, c, nx, ny)
+    counts = np.array([len(cells) for _, (cells, _) in parts])  # (P,) cells per kept frame
+    frame = np.repeat(np.arange(len(parts)), counts)  # (M,) which kept frame each cell is from
+    # relative_pose for every kept frame at once: the same float64 operations, element by element.
+    poses = np.array([pose for _, (_, pose) in parts], np.float64).reshape(-1, 3)  # (P, 3)
+    xt, yt, at = (float(v) for v in current_pose)
+    c, s = np.cos(poses[:, 2] - at), np.sin(poses[:, 2] - at)  # (P,)
+    ct, st = np.cos(at), np.sin(at)
+    dx, dy = poses[:, 0] - xt, poses[:, 1] - yt
+    tx, ty = ct * dx + st * dy, -st * dx + ct * dy  # (P,)
+    cx = np.concatenate([cells.x for _, (cells, _) in parts])  # (M,) all frames' cells, own ego frames
+    cy = np.concatenate([cells.y for _, (cells, _) in parts])
+    cf, sf = c[frame], s[frame]
+    x = cf * cx + (-sf) * cy + tx[frame]  # (M,) current ego frame
+    y = sf * cx + cf * cy + ty[frame]
+    x0, y0, cell = config.bev_x_range[0], config.bev_y_range[0], config.bev_cell
+    flat, inside = _cell_index(x, y, x0, y0, cell, nx, ny)
     if len(flat) == 0:
         return out
-    flat += np.concatenate(offsets)[inside]  # (M_in,) index into the (F * X * Y) grid
+    offsets = np.array([k * size for k, _ in parts], np.int64)  # (P,) frame k's block of the (F * X * Y) grid
+    flat += offsets[frame[inside]]  # (M_in,) index into the (F * X * Y) grid
     # Bin over the occupied cells only (a few thousand) rather than the dense F * X * Y grid: fresh
     # dense arrays of that size cost more in allocation and page faults than the binning itself.
     # Sums per bin still run over the same elements in the same order, so nothing changes.
@@ -261,12 +269,14 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     sy = np.bincount(inv, weights=n * y[inside])
     lid = np.bincount(inv, weights=lidar)
     keep = np.flatnonzero(w)
-    occ, w, sx, sy, lid = occ[keep], w[keep], sx[keep], sy[keep], lid[keep]
-    k, rem = occ // size, occ % size
+    if len(keep) < bins:
+        occ, w, sx, sy, lid = occ[keep], w[keep], sx[keep], sy[keep], lid[keep]
+    rem = occ % size
     ix, iy = rem // ny, rem % ny
-    out[0, k, ix, iy] = (sx / w - (x0 + (ix + 0.5) * c)) / c
-    out[1, k, ix, iy] = (sy / w - (y0 + (iy + 0.5) * c)) / c
-    out[4, k, ix, iy] = np.log1p(lid)
+    planes = out.reshape(5, -1)  # (5, F * X * Y) view: occ indexes a plane directly
+    planes[0, occ] = (sx / w - (x0 + (ix + 0.5) * cell)) / cell
+    planes[1, occ] = (sy / w - (y0 + (iy + 0.5) * cell)) / cell
+    planes[4, occ] = np.log1p(lid)
     # Codes are 0 for pure lidar cells, so only vehicle cells need the (slow) unbuffered maximum.
     cls = np.concatenate([cells.cls for _, (cells, _) in parts])[inside]
     state = np.concatenate([cells.state for _, (cells, _) in parts])[inside]
@@ -275,6 +285,8 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
         codes = np.zeros((2, bins), np.int64)
         np.maximum.at(codes[0], inv[coded], state[coded].astype(np.int64))
         np.maximum.at(codes[1], inv[coded], cls[coded].astype(np.int64))
-        out[2, k, ix, iy] = codes[0, keep]
-        out[3, k, ix, iy] = codes[1, keep]
+        if len(keep) < bins:
+            codes = codes[:, keep]
+        planes[2, occ] = codes[0]
+        planes[3, occ] = codes[1]
     return out
