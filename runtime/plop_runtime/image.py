@@ -8,6 +8,8 @@ by ``resize_labels`` so class ids never blend.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -83,11 +85,29 @@ def normalise_image(resized: np.ndarray, config: PLOPConfig, out: np.ndarray | N
         out = np.empty((3, h, w), np.float32)
     elif out.shape != (3, h, w) or out.dtype != np.float32:
         raise InputError(f"out buffer must be float32 {(3, h, w)}, got {out.dtype} {out.shape}")
-    std = np.asarray(config.image_std, np.float32)
-    scale = (1.0 / (255.0 * std)).reshape(3, 1, 1)  # (3, 1, 1)
-    bias = (np.asarray(config.image_mean, np.float32) / std).reshape(3, 1, 1)
-    np.multiply(img.transpose(2, 0, 1), scale, out=out)  # (3, H, W)
-    out -= bias
+    # A uint8 pixel has 256 values: look each channel up in a table of the float32 results
+    # (x * scale - bias, the same float32 operations as the elementwise form, so bit-identical),
+    # about 2x faster than the arithmetic over the image.
+    planes = cv2.split(np.ascontiguousarray(img))  # 3 x (H, W) uint8
+    for c, table in enumerate(_normalise_tables(tuple(config.image_mean), tuple(config.image_std))):
+        if out[c].flags.c_contiguous:
+            cv2.LUT(planes[c], table, dst=out[c])  # (H, W) float32, written in place
+        else:  # OpenCV would write a new array rather than a strided view
+            out[c] = cv2.LUT(planes[c], table)
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _normalise_tables(mean: tuple[float, ...], std: tuple[float, ...]) -> tuple[np.ndarray, ...]:
+    """Per RGB channel, the (1, 256) float32 table of (v / 255 - mean) / std as normalise_image computes it."""
+    std32 = np.asarray(std, np.float32)
+    scale = (1.0 / (255.0 * std32)).reshape(3, 1)  # (3, 1) float32
+    bias = (np.asarray(mean, np.float32) / std32).reshape(3, 1)
+    tables = np.multiply(np.arange(256, dtype=np.uint8)[None, :], scale)  # (3, 256) float32
+    tables -= bias
+    out = tuple(np.ascontiguousarray(t).reshape(1, 256) for t in tables)
+    for t in out:
+        t.setflags(write=False)  # shared by every call
     return out
 
 
