@@ -63,6 +63,12 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--pi-from", default=LossConfig.pi_from, choices=PI_SOURCES,
                    help="what trains the mixture weights: 'mixture' (the objective, plus the best-mode term) or "
                         "'best_mode' (the best-mode term only; the objective sees them detached)")
+    p.add_argument("--augment", default=None, choices=("none", "mirror"),
+                   help="training-sample augmentation: 'mirror' (each sample mirrored about the ego x axis with "
+                        "probability 1/2, left and right commands swapped) or 'none' (default: plop_deploy.train."
+                        "DEFAULT_AUGMENT)")
+    p.add_argument("--weight-decay", type=float, default=0.0,
+                   help="RAdam's decoupled (AdamW-style) weight decay (default 0)")
     p.add_argument("--no-refit", action="store_true",
                    help="keep the mixture weights as trained (default: refit them to the best checkpoint's final "
                         "means on the validation split)")
@@ -72,9 +78,10 @@ def _train_parser() -> argparse.ArgumentParser:
 
 def _run_train(args: argparse.Namespace) -> None:
     from .loss import LossConfig
-    from .train import train
+    from .train import DEFAULT_AUGMENT, train
 
     result = train(args.data, _config(args.config), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                   augment=DEFAULT_AUGMENT if args.augment is None else args.augment, weight_decay=args.weight_decay,
                    out=args.out, resume=args.resume, seed=args.seed, max_steps=args.max_steps,
                    num_workers=args.workers, progress=not args.no_progress,
                    refit_weights=not args.no_refit,

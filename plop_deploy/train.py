@@ -36,6 +36,7 @@ from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import ConfigMismatchError, DataError, PlopError
 
 from .checkpoint import load_checkpoint, save_checkpoint
+from .data.augment import AUGMENTATIONS, Mirrored
 from .data.dataset import collate, model_inputs
 from .evaluate import open_split, score_dataset
 from .loss import LossConfig, plop_loss
@@ -55,6 +56,8 @@ FALLBACK_LR = 1e-3
 # steps (before its variance rectification starts) are plain momentum SGD: unclipped, lr 1e-3 blows
 # the weights up to Inf within three steps. Later, small sigmas give rare spikes of the same kind.
 GRAD_CLIP_NORM = 100.0
+# Training-sample augmentation by default (plop_deploy.data.augment; --augment none turns it off).
+DEFAULT_AUGMENT = "none"
 
 
 def default_lr(config: PLOPConfig) -> float:
@@ -192,36 +195,48 @@ def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: di
 
 def train(data_dir: str | Path, config: PLOPConfig | str, *, epochs: int, batch_size: int, lr: float | None = None,
           out: str | Path, resume: bool = False, seed: int = 0, max_steps: int | None = None, num_workers: int = 0,
-          progress: bool = True, loss_config: LossConfig | None = None, refit_weights: bool = True) -> dict[str, Any]:
+          progress: bool = True, loss_config: LossConfig | None = None, refit_weights: bool = True,
+          augment: str = DEFAULT_AUGMENT, weight_decay: float = 0.0) -> dict[str, Any]:
     """Train on the "train" split of ``data_dir``, validating on its "val" split; see :func:`train_on_datasets`.
 
-    config: a PLOPConfig or a preset name ("tiny", "small", "paper").
+    config: a PLOPConfig or a preset name ("tiny", "small", "paper"). augment: "mirror" (each
+    training sample mirrored about the ego x axis with probability 1/2, plop_deploy.data.augment)
+    or "none"; validation is never augmented.
     """
     config = PLOPConfig.preset(config) if isinstance(config, str) else config
+    if augment not in AUGMENTATIONS:
+        raise PlopError(f"augment must be one of {list(AUGMENTATIONS)}, got {augment!r}")
     train_set = open_split(data_dir, "train", config)
+    if augment == "mirror":
+        train_set = Mirrored(train_set, config)
     val_set = open_split(data_dir, "val", config)  # may be empty: then the best checkpoint is by train loss
     return train_on_datasets(train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
                              resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
-                             progress=progress, loss_config=loss_config, refit_weights=refit_weights)
+                             progress=progress, loss_config=loss_config, refit_weights=refit_weights,
+                             weight_decay=weight_decay, augment=augment)
 
 
 def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
                       batch_size: int, lr: float | None = None, out: str | Path, resume: bool = False, seed: int = 0,
                       max_steps: int | None = None, num_workers: int = 0, progress: bool = True,
-                      loss_config: LossConfig | None = None, refit_weights: bool = True) -> dict[str, Any]:
+                      loss_config: LossConfig | None = None, refit_weights: bool = True,
+                      weight_decay: float = 0.0, augment: str = "none") -> dict[str, Any]:
     """Train ``PLOP(config)`` on map-style datasets of sample dicts (the batch layout of plop_deploy.loss).
 
     epochs: total epochs of the run (a resumed run continues up to it); max_steps: stop after this
     many optimizer steps in total (counted across resumes). lr None: :func:`default_lr`.
     loss_config None: :class:`LossConfig` defaults. refit_weights: after training, refit the best
     checkpoint's mixture weights to its final means on the validation split (plop_deploy.calibrate);
-    the result's "refit" lists the per-head fits.
+    the result's "refit" lists the per-head fits. weight_decay: RAdam's decoupled (AdamW-style)
+    weight decay. augment: recorded in the checkpoint only (the caller wraps ``train_set``).
     Returns {"best", "last", "step", "epoch", "best_score", "best_metric", "history", "parameters",
     "seconds", "lr", "threads", "world_size"}; history holds one entry per epoch (or partial epoch)
     with the mean train losses and the validation losses and metrics.
     """
     if epochs < 1 or batch_size < 1:
         raise PlopError(f"epochs and batch_size must be >= 1, got {epochs} and {batch_size}")
+    if not (math.isfinite(weight_decay) and weight_decay >= 0):
+        raise PlopError(f"weight_decay must be a finite number >= 0, got {weight_decay}")
     if len(train_set) == 0:
         raise DataError("the training split is empty; build samples first (plop-data build)")
     out = Path(out)
@@ -231,14 +246,16 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
     try:
         return _run(d, train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
                     resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
-                    progress=progress and d.main, loss_config=loss_config, refit_weights=refit_weights)
+                    progress=progress and d.main, loss_config=loss_config, refit_weights=refit_weights,
+                    weight_decay=float(weight_decay), augment=augment)
     finally:
         d.close()
 
 
 def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
          batch_size: int, lr: float, out: Path, resume: bool, seed: int, max_steps: int | None, num_workers: int,
-         progress: bool, loss_config: LossConfig, refit_weights: bool) -> dict[str, Any]:
+         progress: bool, loss_config: LossConfig, refit_weights: bool, weight_decay: float,
+         augment: str) -> dict[str, Any]:
     from tqdm import tqdm
 
     started = time.perf_counter()
@@ -247,7 +264,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     torch.manual_seed(seed)
     model = PLOP(config).to(device)
     model.emit_log_pi = True  # the loss takes log-softmax weights: modes near 0 keep their gradient
-    optimizer = torch.optim.RAdam(model.parameters(), lr=lr)
+    optimizer = torch.optim.RAdam(model.parameters(), lr=lr, weight_decay=weight_decay,
+                                  decoupled_weight_decay=weight_decay > 0)
     step, epoch, in_epoch = 0, 0, 0
     best_score, history = math.inf, []
     metric_name = (f"val (minADE_{config.num_modes} + confADE) / CV ADE, ego + neighbours" if val_set is not None and len(val_set)
@@ -262,6 +280,11 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
         if trained_loss is not None and trained_loss != loss_config.to_dict():
             raise ConfigMismatchError(f"--resume: {source} was trained with loss {trained_loss}, asked for "
                                       f"{loss_config.to_dict()}; use the same --loss and --mode-weight")
+        regime = {"weight_decay": weight_decay, "augment": augment}
+        trained_regime = {k: meta["train"].get(k, v) for k, v in (("weight_decay", 0.0), ("augment", "none"))}
+        if trained_regime != regime:
+            raise ConfigMismatchError(f"--resume: {source} was trained with {trained_regime}, asked for {regime}; "
+                                      "use the same --weight-decay and --augment")
         if meta["config"].to_dict() != config.to_dict():
             raise ConfigMismatchError(f"--resume: {source} was trained with config {meta['config'].name!r}, "
                                       f"asked for {config.name!r}; use the same config")
@@ -286,7 +309,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     def checkpoint(path: Path, metrics: dict[str, Any]) -> None:
         train_meta = {"in_epoch": in_epoch, "best_score": best_score, "best_metric": metric_name,
                       "history": history, "rng_torch": torch.get_rng_state(), "lr": lr, "seed": seed,
-                      "batch_size": batch_size, "world_size": d.world, "loss_config": loss_config.to_dict()}
+                      "batch_size": batch_size, "world_size": d.world, "loss_config": loss_config.to_dict(),
+                      "weight_decay": weight_decay, "augment": augment}
         save_checkpoint(path, net, step=step, epoch=epoch, metrics=metrics, train_meta=train_meta,
                         optimizer=optimizer)
         if progress:

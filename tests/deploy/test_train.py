@@ -149,6 +149,23 @@ def test_resume_refuses_another_loss(tmp_path: Path) -> None:
         _run(tmp_path, epochs=2, resume=True, loss_config=LossConfig(objective="paper"))
 
 
+def test_weight_decay_and_augment_are_recorded_and_resume_keeps_them(tmp_path: Path) -> None:
+    plain = _run(tmp_path / "a", epochs=1, refit_weights=False)
+    decayed = _run(tmp_path / "b", epochs=1, refit_weights=False, weight_decay=0.5, augment="mirror")
+    _, meta = load_checkpoint(decayed["last"])
+    assert (meta["train"]["weight_decay"], meta["train"]["augment"]) == (0.5, "mirror")
+    a, _ = load_checkpoint(plain["last"])
+    b, _ = load_checkpoint(decayed["last"])
+    # Same data and seed: the decay alone shrinks the weights (decoupled: w <- w (1 - lr wd) per step).
+    wa = torch.linalg.vector_norm(a.ego_heads[0].second.weight)
+    wb = torch.linalg.vector_norm(b.ego_heads[0].second.weight)
+    assert wb < wa
+    with pytest.raises(ConfigMismatchError, match="use the same --weight-decay and --augment"):
+        _run(tmp_path / "b", epochs=2, resume=True, weight_decay=0.1, augment="mirror")
+    with pytest.raises(PlopError, match="weight_decay must be"):
+        _run(tmp_path / "c", weight_decay=-1.0)
+
+
 def test_resume_continues_from_the_saved_step(tmp_path: Path) -> None:
     straight = _run(tmp_path / "a")  # 2 epochs x 2 steps
     assert straight["step"] == 4
