@@ -56,6 +56,10 @@ class PLOPConfig:
     image_width: int = 400
     image_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)  # RGB, on 0..1 values
     image_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+    # How a camera frame is shrunk to (image_height, image_width) (plop_runtime.image.resize_image):
+    # "area" pixel-area averaging; "linear" bilinear for the last < 2x (whole-number shrink steps
+    # are still area-averaged), about 7x cheaper at 640x360 -> 400x224. Samples and bundles record it.
+    image_resize: str = "area"
     # Widths.
     vgg_widths: tuple[int, ...] = (64, 128, 256, 512, 512)
     vgg_depths: tuple[int, ...] = (2, 2, 3, 3, 3)
@@ -108,6 +112,7 @@ class PLOPConfig:
         need(0 <= self.velocity_prior_steps < min(self.ego_past, self.nbr_past),
              f"velocity_prior_steps must be in 0..{min(self.ego_past, self.nbr_past) - 1}, got {self.velocity_prior_steps}")
         need(self.gap_fill in ("linear", "hold"), f"gap_fill must be 'linear' or 'hold', got {self.gap_fill!r}")
+        need(self.image_resize in ("area", "linear"), f"image_resize must be 'area' or 'linear', got {self.image_resize!r}")
         need(all(w >= 1 for w in self.vgg_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")
 
     # Derived geometry.

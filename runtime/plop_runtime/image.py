@@ -35,8 +35,9 @@ def check_image(image: np.ndarray) -> np.ndarray:
 def resize_image(image: np.ndarray, config: PLOPConfig, color: str = "rgb") -> np.ndarray:
     """Camera frame uint8 (h, w, 3) in ``color`` order -> RGB uint8 (H, W, 3) at config.image_size.
 
-    Shrinking uses pixel-area averaging (no aliasing, see :func:`_shrink`), enlarging bilinear
-    interpolation. The result is a new C-contiguous array, never a view of the input.
+    Shrinking follows config.image_resize (see :func:`_shrink`): "area" averages pixel areas (no
+    aliasing), "linear" interpolates bilinearly for the last step of less than 2x. Enlarging is
+    bilinear either way. The result is a new C-contiguous array, never a view of the input.
     """
     if color not in COLOR_ORDERS:
         raise InputError(f"image colour order must be one of {COLOR_ORDERS}, got {color!r}")
@@ -45,7 +46,7 @@ def resize_image(image: np.ndarray, config: PLOPConfig, color: str = "rgb") -> n
     if img.shape[:2] == (h, w):
         out = np.array(img, order="C")
     elif img.shape[0] >= h and img.shape[1] >= w:
-        out = _shrink(np.ascontiguousarray(img), h, w)
+        out = _shrink(np.ascontiguousarray(img), h, w, config.image_resize)
     else:
         out = cv2.resize(np.ascontiguousarray(img), (w, h), interpolation=cv2.INTER_LINEAR)
     if color == "bgr":
@@ -54,13 +55,18 @@ def resize_image(image: np.ndarray, config: PLOPConfig, color: str = "rgb") -> n
     return out  # (H, W, 3)
 
 
-def _shrink(img: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Area-average (h0, w0, 3) down to (h, w, 3).
+def _shrink(img: np.ndarray, h: int, w: int, method: str = "area") -> np.ndarray:
+    """Shrink (h0, w0, 3) to (h, w, 3) by ``method`` (config.image_resize).
 
     OpenCV's area resize has a fast path for an exact integer ratio (about 3x faster than its
     general path: 1600x900 -> 400x224 takes ~4 ms the general way). When the frame divides by
     an integer k leaving less than 2x to go on each axis (1600x900: k = 4 -> 400x225), the k x k
-    average is done that way and the small remainder bilinearly; otherwise the general path.
+    average is done that way and the small remainder bilinearly, whatever the method. Otherwise
+    "area" takes the general area path (1 - 1.5 ms at 640x360 -> 400x224 on one core), and
+    "linear" interpolates bilinearly when less than 2x is left on some axis (0.16 ms there; at
+    1.6x, bilinear taps 2 x 2 of the 1.6 x 1.6 pixels each output covers, a mild aliasing the
+    model is trained with, since the samples use this same function) and takes the general area
+    path when 2x or more is left on both axes.
     """
     h0, w0 = img.shape[:2]
     k = min(h0 // h, w0 // w)
@@ -68,6 +74,8 @@ def _shrink(img: np.ndarray, h: int, w: int) -> np.ndarray:
         img = cv2.resize(img, (w0 // k, h0 // k), interpolation=cv2.INTER_AREA)
         if img.shape[:2] == (h, w):
             return img
+        return cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
+    if method == "linear" and k < 2:
         return cv2.resize(img, (w, h), interpolation=cv2.INTER_LINEAR)
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 

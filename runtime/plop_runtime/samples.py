@@ -42,7 +42,7 @@ BUILD_HINT = "run `plop-data build --data DIR --config X`"
 # What samples bake in: a model config must agree on every field to train, calibrate, gate or score on them.
 SAMPLE_GEOMETRY = ("horizon", "dt", "ego_past", "nbr_past", "max_neighbours", "commands", "seg_classes",
                    "bev_frames", "bev_x_range", "bev_y_range", "bev_cell", "bev_capture_margin", "lidar_ground_z",
-                   "image_height", "image_width", "image_mean", "image_std", "gap_fill")
+                   "image_height", "image_width", "image_mean", "image_std", "image_resize", "gap_fill")
 
 
 def check_sample_config(built: PLOPConfig, config: PLOPConfig, where: object) -> None:

@@ -50,6 +50,33 @@ def test_camera_sized_frame_is_close_to_plain_area_resize():
     assert np.abs(out - ref).mean() < 1.0
 
 
+
+def test_resize_setting_area_is_the_default_and_linear_is_bilinear_below_2x():
+    assert PLOPConfig().image_resize == "area" and PLOPConfig.preset("paper").image_resize == "area"
+    old = PLOPConfig.preset("tiny").to_dict()
+    del old["image_resize"]  # configs saved before the setting existed (checkpoints, bundles, samples)
+    assert PLOPConfig.from_dict(old).image_resize == "area"
+    cam = RNG.integers(0, 256, (103, 180, 3), dtype=np.uint8)  # 1.6x like 640x360 -> 400x224
+    area, linear = CFG, CFG.replace(image_resize="linear")
+    np.testing.assert_array_equal(resize_image(cam, area), cv2.resize(cam, (112, 64), interpolation=cv2.INTER_AREA))
+    np.testing.assert_array_equal(resize_image(cam, linear), cv2.resize(cam, (112, 64), interpolation=cv2.INTER_LINEAR))
+    # Whole-number steps stay area-averaged with either setting; 2x or more left: the area path.
+    big = RNG.integers(0, 256, (256, 448, 3), dtype=np.uint8)  # divides by 4 exactly
+    np.testing.assert_array_equal(resize_image(big, linear), resize_image(big, area))
+    odd = RNG.integers(0, 256, (203, 341, 3), dtype=np.uint8)  # 3x, does not divide
+    np.testing.assert_array_equal(resize_image(odd, linear), cv2.resize(odd, (112, 64), interpolation=cv2.INTER_AREA))
+    with pytest.raises(Exception, match="image_resize must be 'area' or 'linear'"):
+        CFG.replace(image_resize="cubic")
+
+
+def test_samples_built_with_another_resize_are_refused():
+    from plop_runtime.errors import SampleMismatchError
+    from plop_runtime.samples import check_sample_config
+
+    check_sample_config(CFG, CFG, "samples")
+    with pytest.raises(SampleMismatchError, match=r"image_resize: samples 'area', model 'linear'"):
+        check_sample_config(CFG, CFG.replace(image_resize="linear"), "samples")
+
 def test_bgr_input_is_converted():
     img = np.zeros((40, 40, 3), np.uint8)
     img[..., 0] = 200  # blue in BGR
