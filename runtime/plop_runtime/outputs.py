@@ -231,9 +231,11 @@ class OutputDecoder:
         Returns ranked coef (A, K, 2, D), pi (A, K), means (A, K, T, 2), sigmas (A, K, T, 2), float64.
         """
         order = rank_modes(pi)  # (A, K)
-        coef = np.take_along_axis(np.asarray(coef, np.float64), order[:, :, None, None], axis=1)
-        sigma = np.take_along_axis(np.asarray(sigma, np.float64), order[:, :, None, None], axis=1)
-        pi = np.take_along_axis(np.asarray(pi, np.float64), order, axis=1)
+        rows = np.arange(order.shape[0])[:, None]  # (A, 1)
+        # Gather, then widen: the same values as widening first, on the ranked copy only.
+        coef = np.asarray(coef)[rows, order].astype(np.float64)  # (A, K, 2, D)
+        sigma = np.asarray(sigma)[rows, order].astype(np.float64)  # (A, K, 2, T)
+        pi = np.asarray(pi)[rows, order].astype(np.float64)  # (A, K)
         means = np.swapaxes(coef @ self._basis_t, -1, -2)  # (A, K, T, 2); matmul, not einsum: 20x faster here
         means = means + origins[:, None, None, :]
         sigmas = np.swapaxes(sigma, -1, -2)  # (A, K, T, 2)

@@ -189,9 +189,17 @@ class Predictor:
         engine_s = self.runner.last_inference_time() or (t_eng - t_pre)
 
         ego_bad, ego_problems = check_outputs(out["ego_coef"][:1], out["ego_sigma"][:1], out["ego_pi"][:1])
-        ego = self._decoder.agents(out["ego_coef"][:1], out["ego_sigma"][:1], out["ego_pi"][:1], self._origin0,
-                                   ["ego"])[0]
-        neighbours, nbr_bad, nbr_problems = self._neighbours(out, inputs)
+        nbr, nbr_bad, nbr_problems = self._neighbours(out, inputs)
+        # The ego and the kept neighbours ranked and sampled in one vectorised call.
+        coef, sigma, pi, origins = out["ego_coef"][:1], out["ego_sigma"][:1], out["ego_pi"][:1], self._origin0
+        names, track_ids, classes = ["ego"], [None], [None]
+        if nbr is not None:
+            coef, sigma, pi = (np.concatenate([coef, nbr[0]]), np.concatenate([sigma, nbr[1]]),
+                               np.concatenate([pi, nbr[2]]))
+            origins = np.concatenate([origins, nbr[3]])
+            names, track_ids, classes = names + nbr[4], track_ids + nbr[5], classes + nbr[6]
+        agents = self._decoder.agents(coef, sigma, pi, origins, names, track_ids, classes)
+        ego, neighbours = agents[0], agents[1:]
         seg = seg_classes(out["seg_logits"][0]) if "seg_logits" in out else None
         end = time.perf_counter()
         problems = [f"ego: {p}" for p in ego_problems] + [f"neighbours: {p}" for p in nbr_problems]
@@ -203,19 +211,19 @@ class Predictor:
         return Prediction(ego=ego, neighbours=neighbours, seg=seg, health=health, command=command,
                           timestamp=timestamp, times=self._decoder.times)
 
-    def _neighbours(self, out: dict[str, np.ndarray], inputs: ModelInputs
-                    ) -> tuple[list[AgentPrediction], int, list[str]]:
-        """The real neighbours' predictions (feed rows 0..n-1), those failing the output checks dropped.
+    def _neighbours(self, out: dict[str, np.ndarray], inputs: ModelInputs) -> tuple[tuple | None, int, list[str]]:
+        """The real neighbours' raw outputs (feed rows 0..n-1), those failing the output checks dropped.
 
-        Returns (predictions, number dropped as invalid, problems). Raises FeedError when the
+        Returns ((coef, sigma, pi, origins, names, track ids, classes) of the kept rows, or None
+        when there are none; the number dropped as invalid; problems). Raises FeedError when the
         selection and the feeds disagree (an internal inconsistency, never papered over).
         """
         if "nbr_coef" not in out:
-            return [], 0, []
+            return None, 0, []
         ids = inputs.nbr_track_ids
         n = len(ids)
         if n == 0:
-            return [], 0, []
+            return None, 0, []
         mask = inputs.feeds["nbr_mask"][0] > 0.5  # (N,)
         rows = np.flatnonzero(mask)
         if not np.array_equal(rows, np.arange(n)):
@@ -226,9 +234,15 @@ class Predictor:
                             f"disagree with the {n} track ids selected")
         coef, sigma, pi = out["nbr_coef"][0, :n], out["nbr_sigma"][0, :n], out["nbr_pi"][0, :n]
         bad, problems = check_outputs(coef, sigma, pi)
-        keep = np.flatnonzero(~bad)
-        names = [str(int(i)) for i in ids[keep]]
-        classes = [AGENT_CLASSES[int(c)] for c in inputs.nbr_classes[keep]]
-        agents = self._decoder.agents(coef[keep], sigma[keep], pi[keep], inputs.nbr_positions[keep], names,
-                                      [int(i) for i in ids[keep]], classes)
-        return agents, int(bad.sum()), problems
+        nbad = int(bad.sum())
+        if nbad == n:
+            return None, nbad, problems
+        if nbad:
+            keep = np.flatnonzero(~bad)
+            coef, sigma, pi, ids = coef[keep], sigma[keep], pi[keep], ids[keep]
+            positions, cls = inputs.nbr_positions[keep], inputs.nbr_classes[keep]
+        else:
+            positions, cls = inputs.nbr_positions, inputs.nbr_classes
+        track_ids = ids.tolist()
+        return ((coef, sigma, pi, positions, [str(i) for i in track_ids], track_ids,
+                 [AGENT_CLASSES[c] for c in cls.tolist()]), nbad, problems)
