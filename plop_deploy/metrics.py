@@ -1,7 +1,8 @@
 """Metrics on torch batches: the numpy definitions of ``plop_runtime.metrics`` fed from the model's outputs.
 
 :class:`TrajectoryEvaluator` keeps four accumulators, ego and neighbours, each for the model and
-for the constant-velocity baseline, so every report carries the baseline beside the model.
+for the constant-velocity and constant-acceleration baselines, so every report carries the
+baselines beside the model.
 """
 
 from __future__ import annotations
@@ -13,11 +14,11 @@ import torch
 
 from plop_runtime.config import PLOPConfig
 from plop_runtime.metrics import (AGENT_BINS, DEFAULT_KS, MISS_THRESHOLD_M, MetricAccumulator,
-                                  agent_metrics, constant_velocity, format_table, group_label_key, means_from_coef,
-                                  metric_names)
+                                  agent_metrics, ca_steps, constant_acceleration, constant_velocity, format_table,
+                                  group_label_key, means_from_coef, metric_names)
 
 __all__ = ["AGENT_BINS", "DEFAULT_KS", "MISS_THRESHOLD_M", "MetricAccumulator",
-           "TrajectoryEvaluator", "agent_metrics", "constant_velocity", "default_ks", "format_table", "group_label_key",
+           "TrajectoryEvaluator", "agent_metrics", "constant_acceleration", "constant_velocity", "default_ks", "format_table", "group_label_key",
            "means_from_coef", "metric_names"]
 
 # The rows of the headline table (the rest stay in the JSON report).
@@ -25,6 +26,10 @@ HEADLINE = ("minADE_1", "minFDE_1", "MR_1", "minADE_5", "minFDE_5", "MR_5", "min
             "minADE_{K}", "minFDE_{K}", "minMSD_{K}", "MR_{K}", "confADE", "confFDE", "weightFDE",
             "top1_is_best", "top_pi", "pi_entropy", "ECE_top",
             "minADE_{K}_x", "minADE_{K}_y", "minFDE_{K}_x", "minFDE_{K}_y", "count")
+
+
+# Who is scored: the model and two physics baselines.
+SOURCES = ("model", "cv", "ca")
 
 
 def default_ks(config: PLOPConfig) -> tuple[int, ...]:
@@ -37,7 +42,8 @@ def _np(x: torch.Tensor) -> np.ndarray:
 
 
 class TrajectoryEvaluator:
-    """Accumulates ego and neighbour metrics of a model and of the constant-velocity baseline.
+    """Accumulates ego and neighbour metrics of a model and of the constant-velocity ("cv") and
+    constant-acceleration ("ca", :func:`plop_runtime.metrics.constant_acceleration`) baselines.
 
     Agents in a sample's scene = 1 (ego) + its present neighbours; it is every agent's group.
     """
@@ -45,8 +51,8 @@ class TrajectoryEvaluator:
     def __init__(self, config: PLOPConfig, ks: Iterable[int] | None = None) -> None:
         self.config = config
         self.ks = tuple(ks) if ks is not None else default_ks(config)
-        self.acc = {who: {src: MetricAccumulator(self.ks) for src in ("model", "cv")} for who in ("ego", "nbr")}
-        self.ego_by_command = {name: {src: MetricAccumulator(self.ks) for src in ("model", "cv")}
+        self.acc = {who: {src: MetricAccumulator(self.ks) for src in SOURCES} for who in ("ego", "nbr")}
+        self.ego_by_command = {name: {src: MetricAccumulator(self.ks) for src in SOURCES}
                                for name in config.commands}
 
     def add_agents(self, who: str, means: np.ndarray, pi: np.ndarray, gt: np.ndarray, mask: np.ndarray,
@@ -62,6 +68,8 @@ class TrajectoryEvaluator:
         self.acc[who]["model"].add(means, pi, gt, mask, groups, failed)
         cv = constant_velocity(past, gt.shape[1], self.config.dt, self.config.cv_steps)  # (M, 1, T, 2)
         self.acc[who]["cv"].add(cv, np.ones((len(cv), 1)), gt, mask, groups)
+        ca = constant_acceleration(past, gt.shape[1], self.config.dt, ca_steps(self.config))  # (M, 1, T, 2)
+        self.acc[who]["ca"].add(ca, np.ones((len(ca), 1)), gt, mask, groups)
         if who == "ego" and commands is not None:
             commands = np.asarray(commands, np.int64).reshape(-1)
             failed = np.zeros(len(commands), bool) if failed is None else np.asarray(failed, bool).reshape(-1)
@@ -70,6 +78,7 @@ class TrajectoryEvaluator:
                 if sel.any():
                     self.ego_by_command[name]["model"].add(means[sel], pi[sel], gt[sel], mask[sel], failed=failed[sel])
                     self.ego_by_command[name]["cv"].add(cv[sel], np.ones((int(sel.sum()), 1)), gt[sel], mask[sel])
+                    self.ego_by_command[name]["ca"].add(ca[sel], np.ones((int(sel.sum()), 1)), gt[sel], mask[sel])
 
     def add_batch(self, outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> None:
         """outputs: the model's dict; batch: the training batch dict (see plop_deploy.loss.plop_loss)."""
@@ -90,11 +99,12 @@ class TrajectoryEvaluator:
 
     def summary(self) -> dict:
         """{"ego": {"model": {...}, "cv": {...}, "by_agents_in_scene": {...}}, "nbr": {...}, "ks": [...]}."""
-        out: dict = {"ks": list(self.ks), "miss_threshold_m": MISS_THRESHOLD_M, "cv_velocity_steps": self.config.cv_steps}
+        out: dict = {"ks": list(self.ks), "miss_threshold_m": MISS_THRESHOLD_M, "cv_velocity_steps": self.config.cv_steps,
+                     "ca_steps": ca_steps(self.config)}
         for who, accs in self.acc.items():
             calibration = accs["model"].calibration()
             out[who] = {"model": {**accs["model"].summary(), "ECE_top": calibration["ece_top"]},
-                        "cv": self._summary(accs["cv"])}
+                        "cv": self._summary(accs["cv"]), "ca": self._summary(accs["ca"])}
             out[who]["by_agents_in_scene"] = {src: acc.summary_by_group() for src, acc in accs.items()}
             out[who]["calibration"] = calibration
         out["ego"]["by_command"] = {name: {src: self._summary(acc) for src, acc in accs.items()}
@@ -113,12 +123,12 @@ class TrajectoryEvaluator:
         rows = [r.format(K=k) for r in HEADLINE]
         rows = [r for i, r in enumerate(rows) if r not in rows[:i] and (r in ("count", "ECE_top") or r in metric_names(self.ks))]
         columns = {f"{who} {name}": self._summary(self.acc[who][src])
-                   for who in ("ego", "nbr") for src, name in (("model", model_name), ("cv", "CV"))}
+                   for who in ("ego", "nbr") for src, name in (("model", model_name), ("cv", "CV"), ("ca", "CA"))}
         parts = [format_table(columns, rows, title="Trajectory metrics (m; MR = miss rate at 2 m; "
                                                    "top1_is_best / ECE_top: pi as P(mode is the min-ADE mode))")]
         cmd_rows = ["minADE_1", f"minADE_{k}", "confADE", "MR_1", "top1_is_best", "pi_entropy", "count"]
         cmd_cols = {f"{name} {label}": self._summary(accs[src]) for name, accs in self.ego_by_command.items()
-                    if accs["model"].count for src, label in (("model", model_name), ("cv", "CV"))}
+                    if accs["model"].count for src, label in (("model", model_name), ("cv", "CV"), ("ca", "CA"))}
         if cmd_cols:
             parts.append(format_table(cmd_cols, cmd_rows, title="Ego by navigation command"))
         group_cols = {}

@@ -3,8 +3,8 @@
 
     scripts/accuracy_table.py NAME=REPORT.json [NAME=REPORT.json ...] [--out TABLE.md]
 
-For each agent kind (ego, neighbours), one row per report plus the constant-velocity baseline of
-the first report: minADE / minFDE / MR at K = 1 (the top mode), 5, 10 and all modes, confADE /
+For each agent kind (ego, neighbours), one row per report plus the constant-velocity and
+constant-acceleration baselines of the first report: minADE / minFDE / MR at K = 1 (the top mode), 5, 10 and all modes, confADE /
 confFDE, weightFDE, how often the top mode is the best one and the ECE of pi. Ratios to the CV ADE
 are given for minADE_K and confADE. Reports with a different K list their own top-k columns.
 """
@@ -31,9 +31,14 @@ def table(reports: list[tuple[str, dict]], who: str) -> str:
             "confADE", "confADE / CV", "confFDE", "weightFDE", "top1 = best", "ECE", "agents"]
     cv = reports[0][1]["metrics"][who]["cv"]
     cv_ade = cv["minADE_1"]
-    rows = [["constant velocity", *([_fmt(cv["minADE_1"])] * len(ks)), *([_fmt(cv["minFDE_1"])] * len(ks)),
-             *([_fmt(cv["MR_1"])] * len(ks)), _fmt(cv["confADE"]), "1.00", _fmt(cv["confFDE"]), _fmt(cv["weightFDE"]),
-             "-", "-", str(int(cv["count"]))]]
+    rows = []
+    baselines = [("constant velocity", cv)]
+    if "ca" in reports[0][1]["metrics"][who]:  # reports written before the CA baseline have none
+        baselines.append(("constant acceleration", reports[0][1]["metrics"][who]["ca"]))
+    for label, b in baselines:
+        rows.append([label, *([_fmt(b["minADE_1"])] * len(ks)), *([_fmt(b["minFDE_1"])] * len(ks)),
+                     *([_fmt(b["MR_1"])] * len(ks)), _fmt(b["confADE"]), _fmt(b["confADE"] / cv_ade, 2),
+                     _fmt(b["confFDE"]), _fmt(b["weightFDE"]), "-", "-", str(int(b["count"]))])
     for name, r in reports:
         m = r["metrics"][who]["model"]
         cal = r["metrics"][who].get("calibration", {})

@@ -98,6 +98,41 @@ def constant_velocity(past: np.ndarray, horizon: int, dt: float, steps: int) -> 
     return (velocity[:, None, :] * times[:, None])[:, None]  # (M, 1, T, 2)
 
 
+# Window of the constant-acceleration baseline when the model has no acceleration prior (steps):
+# the best of 2..5 on the main job's validation split (0.2 s windows; positions there are exact).
+CA_STEPS = 2
+
+
+def ca_steps(config) -> int:
+    """Steps w of the constant-acceleration baseline: the model's ``accel_prior_steps`` (one rule for
+    the prior and the baseline), else :data:`CA_STEPS`."""
+    return int(getattr(config, "accel_prior_steps", 0) or CA_STEPS)
+
+
+def constant_acceleration(past: np.ndarray, horizon: int, dt: float, steps: int) -> np.ndarray:
+    """Constant-acceleration prediction relative to the current position: (M, 1, T, 2).
+
+    past (M, P, 2), last row the current position. v = (past[-1] - past[-1-w]) / (w dt), the mean
+    velocity over the last w steps, a = its change from the w steps before, over w dt (w shrinks to
+    (P - 1) // 2 for a shorter past; a past of 2 rows is constant velocity). Prediction:
+    v t + a t^2 / 2 for t = dt .. horizon dt: the model's acceleration prior with zero departures.
+    """
+    past = np.asarray(past, np.float64)
+    if past.ndim != 3 or past.shape[-1] != 2 or past.shape[1] < 2:
+        raise InputError(f"constant_acceleration: past must be (M, P >= 2, 2), got {past.shape}")
+    if int(steps) < 1:
+        raise InputError(f"constant_acceleration: steps must be >= 1, got {steps}")
+    w = min(int(steps), (past.shape[1] - 1) // 2)
+    times = poly.time_grid(horizon, dt)[:, None]  # (T, 1)
+    if w < 1:
+        return constant_velocity(past, horizon, dt, 1)
+    span = w * dt
+    recent = past[:, -1] - past[:, -1 - w]  # (M, 2)
+    before = past[:, -1 - w] - past[:, -1 - 2 * w]  # (M, 2)
+    velocity, accel = recent / span, (recent - before) / (span * span)  # (M, 2)
+    return (velocity[:, None, :] * times + 0.5 * accel[:, None, :] * times ** 2)[:, None]  # (M, 1, T, 2)
+
+
 def _check(means: np.ndarray, pi: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> None:
     ok = means.ndim == 4 and means.shape[-1] == 2
     if ok:

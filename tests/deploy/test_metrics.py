@@ -9,8 +9,8 @@ import torch
 from plop_deploy.metrics import TrajectoryEvaluator, default_ks
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import InputError
-from plop_runtime.metrics import (MetricAccumulator, agent_metrics, constant_velocity, format_table,
-                                  means_from_coef, metric_names)
+from plop_runtime.metrics import (CA_STEPS, MetricAccumulator, agent_metrics, ca_steps, constant_acceleration,
+                                  constant_velocity, format_table, means_from_coef, metric_names)
 
 # One agent, two steps, truth along x. Mode A: 1 m to the left all along; mode B: exact, then 2.5 m long.
 GT = np.array([[[1.0, 0.0], [2.0, 0.0]]])  # (1, T=2, 2)
@@ -133,6 +133,27 @@ def test_constant_velocity() -> None:
         constant_velocity(past, 1, 1.0, steps=0)
 
 
+def test_constant_acceleration() -> None:
+    # x(s) = 2 s + 0.5 * 3 s^2 on the past s = -4 .. 0 (dt 1): 2-step windows recover a = 3 exactly;
+    # v is the mean velocity of the last window (the rule measured best on the main job's data).
+    s_ = np.arange(-4.0, 1.0)
+    past = np.stack([2.0 * s_ + 1.5 * s_ ** 2, np.zeros_like(s_)], axis=-1)[None]  # (1, 5, 2)
+    pred = constant_acceleration(past, horizon=2, dt=1.0, steps=2)  # (1, 1, 2, 2)
+    v = (past[0, -1, 0] - past[0, -3, 0]) / 2.0  # mean velocity over the last 2 s: 2 - 3 = -1
+    np.testing.assert_allclose(pred[0, 0, :, 0], [v * 1 + 1.5 * 1, v * 2 + 1.5 * 4])
+    np.testing.assert_allclose(pred[0, 0, :, 1], 0.0)
+    # A 3-row past allows w = 1 only; a 2-row past is constant velocity.
+    np.testing.assert_allclose(constant_acceleration(past[:, -3:], 1, 1.0, steps=2),
+                               constant_acceleration(past, 1, 1.0, steps=1))
+    np.testing.assert_allclose(constant_acceleration(past[:, -2:], 3, 1.0, steps=2),
+                               constant_velocity(past[:, -2:], 3, 1.0, steps=1))
+    with pytest.raises(InputError, match="steps must be >= 1"):
+        constant_acceleration(past, 1, 1.0, steps=0)
+    # One rule for the model's acceleration prior and the baseline.
+    cfg = PLOPConfig.preset("tiny")
+    assert ca_steps(cfg.replace(accel_prior_steps=3)) == 3 and ca_steps(cfg.replace(accel_prior_steps=0)) == CA_STEPS
+
+
 def test_one_velocity_rule_for_the_prior_and_the_baseline() -> None:
     cfg = PLOPConfig.preset("tiny")
     assert cfg.cv_steps == cfg.velocity_prior_steps == 5
@@ -201,6 +222,7 @@ def test_trajectory_evaluator_on_a_torch_batch() -> None:
     s = ev.summary()
     assert s["ego"]["model"]["minADE_1"] == 0.0 and s["ego"]["model"]["confADE"] == 0.0
     assert s["ego"]["cv"]["minADE_1"] == 0.0  # constant velocity is exact here too
+    assert s["ego"]["ca"]["minADE_1"] == 0.0  # and so is constant acceleration (zero acceleration)
     assert s["nbr"]["model"]["count"] == 1 and s["nbr"]["model"]["minFDE_2"] == pytest.approx(3.0)
     # CV of the neighbour: (10 - 9) / 2 = 0.5 m/s along x -> (0.5, 0), (1, 0) vs (0, 0), (0, 3)
     assert s["nbr"]["cv"]["minFDE_1"] == pytest.approx(np.hypot(1.0, 3.0))
@@ -209,5 +231,5 @@ def test_trajectory_evaluator_on_a_torch_batch() -> None:
     assert list(s["ego"]["by_command"]) == [cfg.commands[0]]
     assert s["cv_velocity_steps"] == cfg.cv_steps
     table = ev.table()
-    assert "ego PLOP" in table and "nbr CV" in table and "minADE_2" in table and "By number of agents" in table
+    assert "ego PLOP" in table and "nbr CV" in table and "ego CA" in table and "minADE_2" in table and "By number of agents" in table
     assert "ECE_top" in table and "Ego by navigation command" in table
