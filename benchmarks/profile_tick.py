@@ -1,13 +1,15 @@
-"""Where a tick's preprocessing goes, and the one-pass BEV against the step-by-step form it replaced.
+"""Where a tick's pre- and post-processing go, each step against the form it replaced.
 
     python benchmarks/profile_tick.py [--data DIR] [--config paper] [--reps 60]
 
 On real frames (a drive log, or the procedural drive without --data), in one process with the
-two implementations interleaved (same load for both): the newest sweep reduced to cells
-(``frame_cells``), the 20-frame re-binning (``render_stack``), the camera resize and normalise,
-and a whole ``InputBuilder.push + build``. The previous implementations are the references kept
-in ``tests/runtime/test_bev.py`` (which also proves the outputs bit-identical). Prints median and
-minimum ms of each, and the load average.
+implementations interleaved (same load for both): the newest sweep reduced to cells
+(``frame_cells``), the 20-frame re-binning (``render_stack``), the camera resize (both
+``image_resize`` settings) and normalise, a whole ``InputBuilder.push + build`` (each resize
+setting), and the post-processing (output checks, ranking and sampling of
+the ego and 10 neighbours on engine-shaped outputs). The previous implementations are the
+references kept in ``tests/runtime/test_bev.py`` and ``test_preprocess.py`` (which prove the
+outputs bit-identical). Prints median and minimum ms of each, the cores and the load average.
 """
 
 from __future__ import annotations
@@ -40,10 +42,14 @@ def main() -> None:
     args = p.parse_args()
     sys.path.insert(0, str(ROOT / "tests" / "runtime"))
     from test_bev import _reference_frame_cells, _reference_render_stack
+    from test_preprocess import _reference_normalise
+
+    import cv2
 
     from plop_runtime import bev
     from plop_runtime.config import PLOPConfig
     from plop_runtime.image import normalise_image, resize_image
+    from plop_runtime.outputs import OutputDecoder, check_outputs
     from plop_runtime.replay import load_frames, procedural_drive
     from plop_runtime.stream import InputBuilder
 
@@ -67,25 +73,49 @@ def main() -> None:
         rows.append(("render_stack (20 frames), now", _time(lambda: bev.render_stack(history, pose, cfg, out), args.reps)))
     resized = resize_image(frame.image, cfg)
     buf = np.empty((3,) + cfg.image_size, np.float32)
-    rows.append(("resize_image", _time(lambda: resize_image(frame.image, cfg), args.reps)))
-    rows.append(("normalise_image", _time(lambda: normalise_image(resized, cfg, out=buf), args.reps)))
+    linear = cfg.replace(image_resize="linear")
+    rows.append(("resize_image, image_resize='area'", _time(lambda: resize_image(frame.image, cfg), args.reps)))
+    rows.append(("resize_image, image_resize='linear'", _time(lambda: resize_image(frame.image, linear), args.reps)))
+    rows.append(("normalise_image, previous (float32 arithmetic)", _time(lambda: _reference_normalise(resized, cfg, out=buf), args.reps)))
+    rows.append(("normalise_image, now (lookup tables)", _time(lambda: normalise_image(resized, cfg, out=buf), args.reps)))
     rest = frames[cfg.bev_frames + 1:]
-    k = {"i": 0}
 
-    def push_build():
-        if k["i"] >= len(rest):
-            builder.reset()
-            for f in frames[:cfg.bev_frames + 1]:
-                builder.push(f)
-            k["i"] = 0
-        builder.push(rest[k["i"]])
-        builder.build()
-        k["i"] += 1
+    def push_build(config):
+        b = InputBuilder(config)
+        k = {"i": len(rest)}
 
-    rows.append(("InputBuilder.push + build (whole preprocessing)", _time(push_build, min(args.reps, 200))))
+        def tick():
+            if k["i"] >= len(rest):
+                b.reset()
+                for f in frames[:config.bev_frames + 1]:
+                    b.push(f)
+                k["i"] = 0
+            b.push(rest[k["i"]])
+            b.build()
+            k["i"] += 1
+        return tick
+
+    for name, config in (("area", cfg), ("linear", linear)):
+        rows.append((f"InputBuilder.push + build, image_resize='{name}'", _time(push_build(config), min(args.reps, 200))))
+    rng = np.random.default_rng(0)
+    k, d, t, n = cfg.num_modes, cfg.degree, cfg.horizon, cfg.max_neighbours
+    logits = rng.normal(size=(1 + n, k))
+    raw = {"coef": rng.normal(size=(1 + n, k, 2, d)).astype(np.float32),
+           "sigma": rng.uniform(0.1, 3.0, (1 + n, k, 2, t)).astype(np.float32),
+           "pi": (np.exp(logits) / np.exp(logits).sum(1, keepdims=True)).astype(np.float32)}
+    decoder = OutputDecoder(cfg.horizon, cfg.dt, cfg.degree)
+    origins = rng.normal(size=(1 + n, 2))
+    names = ["ego"] + [str(i) for i in range(n)]
+
+    def post():
+        check_outputs(raw["coef"][:1], raw["sigma"][:1], raw["pi"][:1])
+        check_outputs(raw["coef"][1:], raw["sigma"][1:], raw["pi"][1:])
+        decoder.agents(raw["coef"], raw["sigma"], raw["pi"], origins, names)
+    rows.append((f"post: output checks, rank and sample ego + {n} neighbours", _time(post, args.reps)))
     cells_n = [len(h[0]) for h in history if h]
     print(f"config {cfg.name}, frames from {args.data or 'procedural drive'}: sweep {len(frame.lidar)} points, "
-          f"image {frame.image.shape}, {int(np.mean(cells_n))} cells per frame; load average before {load:.2f}, "
+          f"image {frame.image.shape}, {int(np.mean(cells_n))} cells per frame; {len(os.sched_getaffinity(0))} cores, "
+          f"OpenCV threads {cv2.getNumThreads()}; load average before {load:.2f}, "
           f"after {os.getloadavg()[0]:.2f}")
     print("| step | median ms | min ms |\n|---|---|---|")
     for name, (med, mn) in rows:

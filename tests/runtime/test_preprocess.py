@@ -97,12 +97,12 @@ def test_normalise_values_and_buffer():
 
 
 
-def _reference_normalise(img, config):
+def _reference_normalise(img, config, out=None):
     """The elementwise float32 form normalise_image had before its lookup tables."""
     std = np.asarray(config.image_std, np.float32)
     scale = (1.0 / (255.0 * std)).reshape(3, 1, 1)
     bias = (np.asarray(config.image_mean, np.float32) / std).reshape(3, 1, 1)
-    out = np.multiply(img.transpose(2, 0, 1), scale)  # (3, H, W) float32
+    out = np.multiply(img.transpose(2, 0, 1), scale, out=out)  # (3, H, W) float32
     out -= bias
     return out
 
