@@ -18,9 +18,7 @@ and is flagged ``pose_glitch``.
 
 from __future__ import annotations
 
-import os
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, fields, replace
 from typing import Generic, TypeVar
 
@@ -132,12 +130,6 @@ class _TickRing(Generic[T]):
         self.items.clear()
 
 
-def _image_worker() -> ThreadPoolExecutor | None:
-    """One thread for the camera frame where this process may run on 2 or more cores, else None."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="plop-image") if cores >= 2 else None
-
-
 class InputBuilder:
     """Streaming state shared by training and the vehicle: push frames at 10 Hz, build feeds.
 
@@ -163,8 +155,6 @@ class InputBuilder:
         self._tracks: _TickRing[TrackFrame] = _TickRing(config.nbr_past)
         self._bev = np.zeros(config.bev_shape, np.float32)  # (5, F, X, Y)
         self._image = np.zeros((3,) + config.image_size, np.float32)  # (3, H, W)
-        self._image_next = np.zeros((3,) + config.image_size, np.float32)  # the next frame's, swapped in on accept
-        self._worker = _image_worker()
         self.reset()
 
     def reset(self) -> None:
@@ -225,16 +215,8 @@ class InputBuilder:
                              "poses must be in metres (a map frame, not degrees or millimetres)")
         self.config.command_index(frame.command)
         detections, invalid, duplicates = clean_detections(frame.detections)
-        # The camera frame is resized and normalised (into the spare buffer) on the worker thread
-        # while this one rasterises the sweep: OpenCV releases the GIL, and the engine is idle now.
-        job = None if frame.image is None else self._start_image(frame.image)
-        try:
-            cells, sweep = frame_cells(frame.lidar, detections, self.config)
-        except BaseException:
-            if isinstance(job, Future):
-                wait([job])  # the worker writes _image_next: never leave it running
-            raise
-        resized = None if job is None else job.result() if isinstance(job, Future) else job()
+        cells, sweep = frame_cells(frame.lidar, detections, self.config)
+        resized = None if frame.image is None else resize_image(frame.image, self.config, self.color)
         glitch = self._monitor.check(pose, t)
 
         if self._time is None:
@@ -264,17 +246,7 @@ class InputBuilder:
         self._image_missing = resized is None
         if resized is not None:
             self._resized = resized
-            self._image, self._image_next = self._image_next, self._image
-
-    def _start_image(self, image: np.ndarray):
-        """Resize ``image`` and normalise it into _image_next: a Future on the worker, else a callable
-        run after the sweep (the same order of checks as before: a bad sweep is reported first)."""
-        def prepare() -> np.ndarray:
-            resized = resize_image(image, self.config, self.color)  # (H, W, 3) uint8, InputError if bad
-            normalise_image(resized, self.config, out=self._image_next)
-            return resized
-
-        return prepare if self._worker is None else self._worker.submit(prepare)
+            normalise_image(resized, self.config, out=self._image)
 
     def build(self, command: str | None = None) -> ModelInputs:
         """Feeds for the newest frame. ``command`` defaults to the newest frame's command."""

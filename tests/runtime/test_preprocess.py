@@ -263,33 +263,3 @@ def test_sample_errors(tmp_path):
     with pytest.raises(DataError, match=r"lacks fields \['bev'\]"):
         with SampleWriter(tmp_path, "test", CFG) as writer:
             writer.add({k: v for k, v in fake_sample(CFG, 0).items() if k != "bev"})
-
-
-def test_image_worker_thread_gives_the_same_feeds_and_errors():
-    """The camera frame is prepared on a worker thread where there are 2+ cores: same bytes, same errors."""
-    from concurrent.futures import ThreadPoolExecutor
-    from dataclasses import replace
-
-    from plop_runtime.replay import procedural_drive
-    from plop_runtime.stream import InputBuilder
-
-    cfg = PLOPConfig.preset("tiny")
-    threaded, inline = InputBuilder(cfg), InputBuilder(cfg)
-    threaded._worker, inline._worker = ThreadPoolExecutor(max_workers=1), None
-    frames = procedural_drive(24, seed=5, points=500, image_size=(90, 160))
-    frames[7] = replace(frames[7], image=None)  # a lost camera frame: the last one is kept
-    for k, frame in enumerate(frames):
-        if k in (5, 12):
-            bad_image = replace(frame, image=np.zeros((9, 9), np.uint8))
-            bad_both = replace(bad_image, lidar=np.zeros((4, 2)))
-            for bad, match in ((bad_image, "camera image must have shape"), (bad_both, r"lidar sweep must have shape")):
-                for builder in (threaded, inline):
-                    before = builder.build().copy().feeds
-                    with pytest.raises(InputError, match=match):
-                        builder.push(bad)
-                    after = builder.build().feeds
-                    assert all(before[n].tobytes() == after[n].tobytes() for n in before)
-        a, b = threaded, inline
-        a.push(frame), b.push(frame)
-        fa, fb = a.build().feeds, b.build().feeds
-        assert fa.keys() == fb.keys() and all(fa[n].tobytes() == fb[n].tobytes() for n in fa), k
