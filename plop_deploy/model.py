@@ -217,11 +217,36 @@ class PLOP(nn.Module):
         self.emit_log_pi = False
         self.prior_steps = cfg.velocity_prior_steps
         self.prior_span_s = cfg.cv_steps * cfg.dt
+        self.accel_steps = cfg.accel_prior_steps
+        e_quad = torch.zeros(cfg.degree)
+        if cfg.degree >= 2:
+            e_quad[-2] = 1.0
+        self.register_buffer("e_quad", e_quad, persistent=False)
 
     def velocity(self, track: torch.Tensor) -> torch.Tensor:
         """Mean velocity over the last ``velocity_prior_steps`` steps: track (..., P, 2) -> (..., 2) m/s."""
         k = self.prior_steps
         return (track[..., -1, :] - track[..., -1 - k, :]) / self.prior_span_s
+
+    @property
+    def has_prior(self) -> bool:
+        return bool(self.prior_steps or self.accel_steps)
+
+    def motion_prior(self, track: torch.Tensor) -> torch.Tensor:
+        """Coefficients the prior adds to every mode: track (..., P, 2) -> (..., 2, D).
+
+        Constant acceleration (``accel_prior_steps`` w > 0): v t + a t^2 / 2 with v the mean
+        velocity over the last w steps and a its change from the w steps before, over w dt.
+        Otherwise constant velocity (:meth:`velocity`).
+        """
+        if self.accel_steps:
+            w = self.accel_steps
+            span = w * self.config.dt
+            recent = track[..., -1, :] - track[..., -1 - w, :]  # (..., 2)
+            before = track[..., -1 - w, :] - track[..., -1 - 2 * w, :]  # (..., 2)
+            accel = (recent - before) / (span * span)  # (..., 2) m/s^2
+            return (recent / span)[..., None] * self.e_lin + (0.5 * accel)[..., None] * self.e_quad
+        return self.velocity(track)[..., None] * self.e_lin
 
     def forward(self, image: torch.Tensor, bev: torch.Tensor, ego_past: torch.Tensor, command: torch.Tensor,
                 nbr_past: torch.Tensor, nbr_mask: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -237,8 +262,8 @@ class PLOP(nn.Module):
         logits_all = torch.stack([p for _, _, p in per_cmd], dim=1)  # (B, 4, K)
         onehot = (command[:, None] == self.command_ids[None, :]).to(coef_all.dtype)  # (B, 4)
         ego_coef = torch.einsum("bc,bckad->bkad", onehot, coef_all)  # (B, K, 2, D)
-        if self.prior_steps:
-            ego_coef = ego_coef + self.velocity(ego_past)[:, None, :, None] * self.e_lin  # (B, K, 2, D)
+        if self.has_prior:
+            ego_coef = ego_coef + self.motion_prior(ego_past)[:, None]  # (B, K, 2, D)
         ego_sigma = torch.einsum("bc,bckat->bkat", onehot, sigma_all)  # (B, K, 2, T)
         ego_logits = torch.einsum("bc,bck->bk", onehot, logits_all)  # (B, K)
 
@@ -246,8 +271,8 @@ class PLOP(nn.Module):
         tracks = torch.where(present, nbr_past, torch.zeros_like(nbr_past))  # (B, N, Pn, 2)
         nbr_code = self.nbr_encoder(tracks.flatten(0, 1)).unflatten(0, tracks.shape[:2])  # (B, N, Hn)
         nbr_coef, nbr_sigma, nbr_logits = self.nbr_head(nbr_code, bev_code[:, None, :])  # (B, N, K, ...)
-        if self.prior_steps:
-            nbr_coef = nbr_coef + self.velocity(tracks)[:, :, None, :, None] * self.e_lin  # (B, N, K, 2, D)
+        if self.has_prior:
+            nbr_coef = nbr_coef + self.motion_prior(tracks)[:, :, None]  # (B, N, K, 2, D)
 
         seg_logits = self.seg_decoder(feats)  # (B, classes, H, W)
         out = {"ego_coef": ego_coef, "ego_sigma": ego_sigma, "ego_pi": torch.softmax(ego_logits, dim=-1),

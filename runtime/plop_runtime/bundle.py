@@ -478,6 +478,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
         "ego_fc": _ints(1, 65536, n=2), "nbr_fc": _ints(1, 65536, n=2), "seg_widths": _ints(1, 8192, n=5),
         "sigma_min": _num(0.0, 1e3, exclusive=True), "coef_scale": _num(0.0, 1e6, exclusive=True),
         "track_scale": _num(0.0, 1e6, exclusive=True), "velocity_prior_steps": _int(0, 600),
+        "accel_prior_steps": _int(0, 300),
         "alpha_y": _num(0.0, 1e6), "seg_weight": _num(0.0, 1e6), "gap_fill": {"type": "string", "enum": ["linear", "hold"]},
     },
 }

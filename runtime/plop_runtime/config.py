@@ -81,6 +81,12 @@ class PLOPConfig:
     # over the last `velocity_prior_steps` steps of its past track (0 disables). The heads then learn
     # departures from constant velocity; the output is still a degree-D polynomial with no constant.
     velocity_prior_steps: int = 5
+    # Constant-acceleration prior (0: off, the velocity prior above applies): with w > 0 the linear
+    # coefficient gets v = (p[-1] - p[-1-w]) / (w dt) and the t^2 coefficient a / 2, a the change of
+    # that velocity over the previous w steps / (w dt); the heads then learn departures from constant
+    # acceleration. Measured on the main job's data: CA with w = 2 is 0.42x the CV baseline's ADE
+    # for the ego vehicle, 0.38x for neighbours (test split); see README, accuracy.
+    accel_prior_steps: int = 0
     # Loss.
     alpha_y: float = 3.0
     seg_weight: float = 1.0
@@ -111,6 +117,11 @@ class PLOPConfig:
         need(self.sigma_min > 0, "sigma_min must be > 0")
         need(0 <= self.velocity_prior_steps < min(self.ego_past, self.nbr_past),
              f"velocity_prior_steps must be in 0..{min(self.ego_past, self.nbr_past) - 1}, got {self.velocity_prior_steps}")
+        need(self.accel_prior_steps >= 0 and 2 * self.accel_prior_steps < min(self.ego_past, self.nbr_past),
+             f"accel_prior_steps must be in 0..{(min(self.ego_past, self.nbr_past) - 1) // 2} (two windows of the "
+             f"shorter past track), got {self.accel_prior_steps}")
+        need(self.accel_prior_steps == 0 or self.degree >= 2,
+             "accel_prior_steps needs a polynomial degree >= 2 (accel_prior_steps=0: the constant-velocity prior)")
         need(self.gap_fill in ("linear", "hold"), f"gap_fill must be 'linear' or 'hold', got {self.gap_fill!r}")
         need(self.image_resize in ("area", "linear"), f"image_resize must be 'area' or 'linear', got {self.image_resize!r}")
         need(all(w >= 1 for w in self.vgg_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")
@@ -216,12 +227,15 @@ class PLOPConfig:
         return dataclasses.replace(self, **changes)
 
 
+# Every preset uses the constant-acceleration prior (accel_prior_steps = 2, issue 10: measured on the
+# main job's data; a config saved without the field keeps the constant-velocity prior).
 PRESETS: dict[str, PLOPConfig] = {
     # Full-width VGG16 at 224x400 (16:9 like CAM_FRONT, both sides a multiple of 8).
-    "paper": PLOPConfig(name="paper"),
+    "paper": PLOPConfig(name="paper", accel_prior_steps=2),
     # CPU-trainable in about ten minutes on two cores: same graph, narrow and a small image.
     "small": PLOPConfig(
         name="small",
+        accel_prior_steps=2,
         image_height=96,
         image_width=176,
         vgg_widths=(16, 32, 48, 64, 64),
@@ -239,6 +253,7 @@ PRESETS: dict[str, PLOPConfig] = {
     # For tests: the same graph, as narrow as it goes.
     "tiny": PLOPConfig(
         name="tiny",
+        accel_prior_steps=2,
         image_height=64,
         image_width=112,
         vgg_widths=(4, 8, 8, 16, 16),

@@ -16,7 +16,8 @@ from plop_runtime.config import PLOPConfig
 
 C = 0.5 * math.log(2 * math.pi)  # -log N(mu | mu, 1)
 # One step per second, mean(t) = a t: every number below is checkable on paper.
-CFG = PLOPConfig.preset("tiny").replace(num_modes=2, horizon=2, degree=1, dt=1.0, alpha_y=3.0, seg_weight=0.5)
+CFG = PLOPConfig.preset("tiny").replace(num_modes=2, horizon=2, degree=1, dt=1.0, alpha_y=3.0, seg_weight=0.5,
+                                           accel_prior_steps=0)
 TRAJ = LossConfig(objective="trajectory", mode_weight=0.0, pi_from="mixture")
 PAPER = LossConfig(objective="paper", mode_weight=0.0, pi_from="mixture")
 

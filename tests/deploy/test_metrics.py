@@ -203,7 +203,7 @@ def test_empty_accumulator_and_bad_shapes() -> None:
 
 
 def test_trajectory_evaluator_on_a_torch_batch() -> None:
-    cfg = PLOPConfig.preset("tiny").replace(num_modes=2, horizon=2, degree=1, dt=1.0)
+    cfg = PLOPConfig.preset("tiny").replace(num_modes=2, horizon=2, degree=1, dt=1.0, accel_prior_steps=0)
     assert default_ks(cfg) == (1, 2, 5, 10)
     ev = TrajectoryEvaluator(cfg)
     # Ego moves at 1 m/s along x; the model's mode 1 (pi 0.9) is exact, mode 0 is 1 m left.

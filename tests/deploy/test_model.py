@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from plop_deploy.model import PLOP
 from plop_runtime.config import PLOPConfig
+from plop_runtime.errors import ConfigError
 from plop_runtime.spec import OUTPUT_NAMES, OUTPUTS, resolve_shape
 
 TINY = PLOPConfig.preset("tiny")
@@ -86,7 +88,7 @@ def test_command_selects_its_head(model: PLOP) -> None:
     with torch.no_grad():
         img = model.image_code(model.image_encoder(inputs["image"])[-1])
         coef, _, _ = head(img, model.bev_encoder(inputs["bev"]), model.ego_encoder(inputs["ego_past"]))
-        coef = coef + model.velocity(inputs["ego_past"])[:, None, :, None] * model.e_lin  # the velocity prior
+        coef = coef + model.motion_prior(inputs["ego_past"])[:, None]  # the motion prior
     torch.testing.assert_close(outs[2], coef)
 
 
@@ -134,7 +136,7 @@ def test_torch_export_dynamic_batch_and_neighbours(model: PLOP) -> None:
 
 def test_velocity_prior_makes_zero_heads_constant_velocity() -> None:
     """With the heads' last layers zeroed, every mode is the constant-velocity extrapolation exactly."""
-    cfg = PLOPConfig.preset("tiny")
+    cfg = PLOPConfig.preset("tiny").replace(accel_prior_steps=0)
     model = PLOP(cfg).eval()
     with torch.no_grad():
         for head in list(model.ego_heads) + [model.nbr_head]:
@@ -152,3 +154,37 @@ def test_velocity_prior_makes_zero_heads_constant_velocity() -> None:
     v_nbr = (x["nbr_past"][:, :, -1] - x["nbr_past"][:, :, -1 - k]) / (k * cfg.dt) * present[..., None]
     torch.testing.assert_close(out["nbr_coef"][..., -1], v_nbr[:, :, None, :].expand(-1, -1, cfg.num_modes, -1))
     torch.testing.assert_close(out["nbr_coef"][..., :-1], torch.zeros_like(out["nbr_coef"][..., :-1]))
+
+
+def test_acceleration_prior_makes_zero_heads_constant_acceleration() -> None:
+    """accel_prior_steps = w: zeroed heads give x(t) = v t + a t^2 / 2 from the last 2 w steps of each track."""
+    from plop_runtime.poly import evaluate
+
+    cfg = PLOPConfig.preset("tiny").replace(accel_prior_steps=2)
+    model = PLOP(cfg).eval()
+    with torch.no_grad():
+        for head in list(model.ego_heads) + [model.nbr_head]:
+            head.out.weight.zero_()
+            head.out.bias.zero_()
+    # A track under constant acceleration: p(s) = v0 s + a s^2 / 2 for the past times s <= 0.
+    s = -cfg.dt * torch.arange(cfg.ego_past - 1, -1, -1, dtype=torch.float32)  # (P,)
+    v0, a = torch.tensor([8.0, -0.5]), torch.tensor([-1.5, 0.25])
+    track = v0 * s[:, None] + 0.5 * a * s[:, None] ** 2  # (P, 2)
+    x = model.example_inputs(1, 2)
+    x["ego_past"] = track[None]
+    with torch.no_grad():
+        out = model(**x)
+    w = cfg.accel_prior_steps
+    mean_v = (track[-1] - track[-1 - w]) / (w * cfg.dt)  # the mean velocity over the last w steps
+    coef = out["ego_coef"][0, 0]  # (2, D), highest power first
+    torch.testing.assert_close(coef[:, -2], 0.5 * a, atol=1e-3, rtol=0)  # the acceleration is recovered
+    torch.testing.assert_close(coef[:, -1], mean_v)
+    torch.testing.assert_close(coef[:, :-2], torch.zeros(2, cfg.degree - 2))
+    t = np.arange(1, cfg.horizon + 1) * cfg.dt
+    got = evaluate(coef.double().numpy(), t)  # (2, T)
+    want = mean_v.double().numpy()[:, None] * t + 0.5 * a.double().numpy()[:, None] * t ** 2
+    np.testing.assert_allclose(got, want, atol=5e-3)
+    # Old configs (no field) keep the constant-velocity prior.
+    assert PLOPConfig.from_dict({k: v for k, v in cfg.to_dict().items() if k != "accel_prior_steps"}).accel_prior_steps == 0
+    with pytest.raises(ConfigError, match="accel_prior_steps must be in 0..4"):
+        PLOPConfig.preset("tiny").replace(accel_prior_steps=5)

@@ -165,7 +165,7 @@ def test_select_neighbours_nearest_ties_by_id():
 
 
 def test_ego_past_in_current_frame_with_gap():
-    cfg = CFG.replace(ego_past=5, velocity_prior_steps=2)
+    cfg = CFG.replace(ego_past=5, velocity_prior_steps=2, accel_prior_steps=0)
     ticks = np.array([10, 11, 13, 14])  # tick 12 missing
     poses = np.array([[float(t), 0.0, np.pi / 2] for t in ticks])  # driving along world x, facing +y
     past, gaps = encode_ego_past(ticks, poses, poses[-1], 14, 0, cfg)
@@ -180,7 +180,7 @@ def test_ego_past_in_current_frame_with_gap():
 
 
 def test_nbr_past_from_world_positions():
-    cfg = CFG.replace(nbr_past=4, velocity_prior_steps=2)
+    cfg = CFG.replace(nbr_past=4, velocity_prior_steps=2, accel_prior_steps=0)
     frames = []
     for tick in range(4):
         pose = np.array([2.0 * tick, 0.0, 0.0])
