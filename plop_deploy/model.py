@@ -1,9 +1,10 @@
 """PLOP in PyTorch (Buhet et al., CoRL 2020), as laid out in DESIGN.md.
 
-Encoders: VGG16 on the front camera, 3D convolutions on the 20-frame BEV stack, an LSTM on the ego
+Encoders: an image backbone on the front camera (VGG16 as in the paper, or a ResNet-18-style or
+MobileNetV2-style encoder: ``config.image_backbone``, table :data:`BACKBONES`), 3D convolutions on the 20-frame BEV stack, an LSTM on the ego
 past and one LSTM shared by all neighbours. Heads: per command, a 3-FC stack on [image code, BEV
 code, ego code] (4 stacks, the command input selects one); one 3-FC stack shared by all neighbours
-on [BEV code, neighbour code]; a U-Net decoder over the VGG stages for segmentation.
+on [BEV code, neighbour code]; a U-Net decoder over the image encoder's 5 stages for segmentation.
 
 Each head emits, per mode k, D polynomial coefficients per axis (scaled so a unit raw output
 moves the agent ``coef_scale`` metres at the horizon), T positive sigmas per axis
@@ -39,8 +40,8 @@ class VGGEncoder(nn.Module):
 
     def __init__(self, cfg: PLOPConfig) -> None:
         super().__init__()
-        widths = (3,) + tuple(cfg.vgg_widths)
-        self.stages = nn.ModuleList(_conv_block(widths[i], widths[i + 1], cfg.vgg_depths[i]) for i in range(5))
+        widths = (3,) + tuple(cfg.image_widths)
+        self.stages = nn.ModuleList(_conv_block(widths[i], widths[i + 1], cfg.image_depths[i]) for i in range(5))
         self.pool = nn.MaxPool2d(2, 2)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
@@ -51,11 +52,105 @@ class VGGEncoder(nn.Module):
         return feats
 
 
+class ConvBN(nn.Sequential):
+    """Convolution (no bias), batch norm, then ReLU / ReLU6 / nothing: [0] conv, [1] bn, [2] activation."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int = 1, groups: int = 1, act: str | None = "relu") -> None:
+        layers: list[nn.Module] = [nn.Conv2d(cin, cout, kernel, stride, kernel // 2, groups=groups, bias=False),
+                                   nn.BatchNorm2d(cout)]
+        if act is not None:
+            layers.append(nn.ReLU6(inplace=True) if act == "relu6" else nn.ReLU(inplace=True))
+        super().__init__(*layers)
+
+
+class BasicBlock(nn.Module):
+    """ResNet basic block: two 3x3 convolutions and a shortcut (1x1 projection where the shape changes)."""
+
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = ConvBN(cin, cout, 3, stride)
+        self.conv2 = ConvBN(cout, cout, 3, act=None)
+        self.shortcut = ConvBN(cin, cout, 1, stride, act=None) if stride != 1 or cin != cout else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skip = x if self.shortcut is None else self.shortcut(x)
+        return F.relu(self.conv2(self.conv1(x)) + skip)
+
+
+class _StridedStages(nn.Module):
+    """An encoder whose ``stages`` each halve the size themselves (stride-2 convolutions, ceil)."""
+
+    stages: nn.ModuleList
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        feats = []
+        for stage in self.stages:
+            x = stage(x)  # (B, C_i, ceil(H / 2^i), ceil(W / 2^i))
+            feats.append(x)
+        return feats
+
+
+class ResNetEncoder(_StridedStages):
+    """ResNet-18-style encoder: stage 0 a stride-2 3x3 stem (depth 0 convolutions), stages 1-4 basic
+    blocks whose first block halves the size (a strided block with a projection, not a max-pool, so
+    no identity shortcut crosses a stage boundary). Returns the 5 stage outputs (finest first)."""
+
+    def __init__(self, cfg: PLOPConfig) -> None:
+        super().__init__()
+        w, d = cfg.image_widths, cfg.image_depths
+        stem = [ConvBN(3 if i == 0 else w[0], w[0], 3, 2 if i == 0 else 1) for i in range(d[0])]
+        stages: list[nn.Module] = [nn.Sequential(*stem)]
+        for i in range(1, 5):
+            stages.append(nn.Sequential(*(BasicBlock(w[i - 1] if j == 0 else w[i], w[i], 2 if j == 0 else 1)
+                                          for j in range(d[i]))))
+        self.stages = nn.ModuleList(stages)
+
+
+class InvertedResidual(nn.Module):
+    """MobileNetV2 block: 1x1 expansion, 3x3 depthwise (the stride), linear 1x1 projection; identity
+    shortcut where the shape is kept."""
+
+    def __init__(self, cin: int, cout: int, stride: int, expansion: int) -> None:
+        super().__init__()
+        hidden = cin * expansion
+        self.expand = ConvBN(cin, hidden, 1, act="relu6")
+        self.depthwise = ConvBN(hidden, hidden, 3, stride, groups=hidden, act="relu6")
+        self.project = ConvBN(hidden, cout, 1, act=None)
+        self.residual = stride == 1 and cin == cout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.project(self.depthwise(self.expand(x)))
+        return x + y if self.residual else y
+
+
+class MobileNetV2Encoder(_StridedStages):
+    """MobileNetV2 / EfficientNet-lite-style encoder (ReLU6, no squeeze-excitation): stage 0 a stride-2
+    3x3 stem then depth 0 - 1 inverted residual blocks, stages 1-4 inverted residual blocks whose first
+    halves the size. Returns the 5 stage outputs (finest first)."""
+
+    def __init__(self, cfg: PLOPConfig) -> None:
+        super().__init__()
+        w, d, e = cfg.image_widths, cfg.image_depths, cfg.image_expansion
+        stages: list[nn.Module] = [nn.Sequential(ConvBN(3, w[0], 3, 2, act="relu6"),
+                                                 *(InvertedResidual(w[0], w[0], 1, e) for _ in range(d[0] - 1)))]
+        for i in range(1, 5):
+            stages.append(nn.Sequential(*(InvertedResidual(w[i - 1] if j == 0 else w[i], w[i], 2 if j == 0 else 1, e)
+                                          for j in range(d[i]))))
+        self.stages = nn.ModuleList(stages)
+
+
+# The image encoders by config.image_backbone (plop_runtime.config.IMAGE_BACKBONES names the same
+# keys with their stage-size rule). Each maps (B, 3, H, W) to 5 stage outputs, finest first, of
+# config.image_widths channels and config.image_stage_sizes.
+BACKBONES: dict[str, type[nn.Module]] = {"vgg16": VGGEncoder, "resnet18": ResNetEncoder,
+                                         "mobilenetv2": MobileNetV2Encoder}
+
+
 class ImageCode(nn.Module):
     def __init__(self, cfg: PLOPConfig) -> None:
         super().__init__()
-        h, w = cfg.vgg_stage_sizes[-1]
-        self.reduce = nn.Conv2d(cfg.vgg_widths[-1], cfg.image_code_channels, 1)
+        h, w = cfg.image_stage_sizes[-1]
+        self.reduce = nn.Conv2d(cfg.image_widths[-1], cfg.image_code_channels, 1)
         self.fc = nn.Linear(cfg.image_code_channels * h * w, cfg.image_code)
 
     def forward(self, top: torch.Tensor) -> torch.Tensor:
@@ -147,12 +242,12 @@ class MixtureHead(nn.Module):
 
 
 class SegDecoder(nn.Module):
-    """U-Net decoder: from the coarsest VGG stage up to the input size, with a skip per stage."""
+    """U-Net decoder: from the coarsest image-encoder stage up to the input size, with a skip per stage."""
 
     def __init__(self, cfg: PLOPConfig) -> None:
         super().__init__()
-        enc = tuple(cfg.vgg_widths)  # finest .. coarsest
-        sizes = cfg.vgg_stage_sizes
+        enc = tuple(cfg.image_widths)  # finest .. coarsest
+        sizes = cfg.image_stage_sizes
         self.sizes = tuple(reversed(sizes[:-1])) + (cfg.image_size,)  # target size of each up step
         blocks = []
         cin = enc[-1]
@@ -198,7 +293,7 @@ class PLOP(nn.Module):
         super().__init__()
         self.config = config
         cfg = config
-        self.image_encoder = VGGEncoder(cfg)
+        self.image_encoder = BACKBONES[cfg.image_backbone](cfg)
         self.image_code = ImageCode(cfg)
         self.bev_encoder = BEVEncoder(cfg)
         self.ego_encoder = TrackEncoder(cfg.ego_hidden, cfg.track_scale)

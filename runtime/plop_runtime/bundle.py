@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Iterable
 
-from .config import PLOPConfig
+from .config import IMAGE_BACKBONES, PLOPConfig
 from .errors import (BundleNotFoundError, ConfigError, IntegrityError, ManifestError, ModelFormatError,
                      ResourceLimitError, SchemaVersionError, SignatureError, UnsafePathError)
 from .spec import (INPUT_NAMES, MANIFEST_FORMAT, MANIFEST_SCHEMA, ONNX_METADATA_KEY, OUTPUT_NAMES, VARIANTS,
@@ -472,6 +472,8 @@ CONFIG_SCHEMA: dict[str, Any] = {
         "bev_cell": _num(0.05, 100.0), "bev_capture_margin": _nums(2, 0, 1000), "lidar_ground_z": _num(-100, 100),
         "image_height": _int(32, 4096), "image_width": _int(32, 4096),
         "image_mean": _nums(3, -1e3, 1e3), "image_std": _nums(3, 1e-6, 1e3),
+        "image_backbone": {"type": "string", "enum": sorted(IMAGE_BACKBONES)},
+        "image_widths": _ints(1, 8192, n=5), "image_depths": _ints(1, 16, n=5), "image_expansion": _int(1, 64),
         "vgg_widths": _ints(1, 8192, n=5), "vgg_depths": _ints(1, 16, n=5), "image_code": _int(1, 65536),
         "image_code_channels": _int(1, 8192), "bev_widths": _ints(1, 8192, max_items=8), "bev_code": _int(1, 65536),
         "bev_code_channels": _int(1, 8192), "ego_hidden": _int(1, 65536), "nbr_hidden": _int(1, 65536),
@@ -482,7 +484,10 @@ CONFIG_SCHEMA: dict[str, Any] = {
         "alpha_y": _num(0.0, 1e6), "seg_weight": _num(0.0, 1e6), "gap_fill": {"type": "string", "enum": ["linear", "hold"]},
     },
 }
-CONFIG_SCHEMA["required"] = sorted(CONFIG_SCHEMA["properties"])
+# A version-1 config (bundles made before the backbone choice) has vgg_widths / vgg_depths and no
+# image_backbone / image_expansion: PLOPConfig.from_dict reads it as VGG16, so neither form is required.
+_IMAGE_ENCODER = {"image_backbone", "image_widths", "image_depths", "image_expansion", "vgg_widths", "vgg_depths"}
+CONFIG_SCHEMA["required"] = sorted(set(CONFIG_SCHEMA["properties"]) - _IMAGE_ENCODER)
 
 _TENSOR = {
     "type": "object", "required": ["name", "dtype", "shape"], "additionalProperties": True,

@@ -14,13 +14,19 @@ from typing import Any
 
 from .errors import ConfigError
 
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2
+# Version 1 named the image encoder's stage widths and depths after VGG; from_dict reads those names.
+LEGACY_FIELDS = {"vgg_widths": "image_widths", "vgg_depths": "image_depths"}
 
 COMMANDS = ("follow", "left", "straight", "right")
 SEG_CLASSES = ("void", "vehicle", "pedestrian", "traffic_sign", "lane_marking", "road", "sidewalk")
 AGENT_CLASSES = ("two_wheeler", "car", "truck")
 AGENT_STATES = ("parked", "stopped", "dynamic")
 BEV_CHANNELS = ("mean_dx", "mean_dy", "state", "class", "lidar_count")
+# Image encoders (plop_deploy.model.BACKBONES builds them). Each returns 5 stage outputs, finest
+# first; the value is how a stage halves the spatial size: VGG max-pools (floor), the others use
+# stride-2 convolutions with padding 1 (ceil).
+IMAGE_BACKBONES = {"vgg16": "floor", "resnet18": "ceil", "mobilenetv2": "ceil"}
 
 
 @dataclass(frozen=True)
@@ -60,9 +66,15 @@ class PLOPConfig:
     # "area" pixel-area averaging; "linear" bilinear for the last < 2x (whole-number shrink steps
     # are still area-averaged), about 7x cheaper at 640x360 -> 400x224. Samples and bundles record it.
     image_resize: str = "area"
+    # Image encoder: one of IMAGE_BACKBONES, 5 stages (finest first), each with a width (output
+    # channels) and a depth: VGG convolutions per stage; ResNet basic blocks per stage (stage 0: the
+    # stem convolutions); MobileNetV2 inverted residual blocks per stage (stage 0: the stem
+    # convolution, then depth - 1 blocks), whose hidden width is image_expansion x the block's input.
+    image_backbone: str = "vgg16"
+    image_widths: tuple[int, ...] = (64, 128, 256, 512, 512)
+    image_depths: tuple[int, ...] = (2, 2, 3, 3, 3)
+    image_expansion: int = 6
     # Widths.
-    vgg_widths: tuple[int, ...] = (64, 128, 256, 512, 512)
-    vgg_depths: tuple[int, ...] = (2, 2, 3, 3, 3)
     image_code: int = 512
     image_code_channels: int = 32  # 1x1 reduction before the image code FC
     bev_widths: tuple[int, ...] = (32, 64, 128)
@@ -110,7 +122,12 @@ class PLOPConfig:
         need(self.bev_frames >= 1, "bev_frames must be >= 1")
         need(self.bev_x_range[1] > self.bev_x_range[0] and self.bev_y_range[1] > self.bev_y_range[0], "empty BEV range")
         need(self.bev_cell > 0, "bev_cell must be > 0")
-        need(len(self.vgg_widths) == 5 and len(self.vgg_depths) == 5, "VGG has 5 stages: vgg_widths and vgg_depths need 5 entries")
+        need(self.image_backbone in IMAGE_BACKBONES,
+             f"image_backbone must be one of {sorted(IMAGE_BACKBONES)}, got {self.image_backbone!r}")
+        need(len(self.image_widths) == 5 and len(self.image_depths) == 5,
+             "the image encoder has 5 stages: image_widths and image_depths need 5 entries")
+        need(all(d >= 1 for d in self.image_depths), f"image_depths must be >= 1, got {self.image_depths}")
+        need(self.image_expansion >= 1, f"image_expansion must be >= 1, got {self.image_expansion}")
         need(len(self.seg_widths) == 5, "seg_widths needs 5 entries (one per decoder stage)")
         need(self.image_height >= 32 and self.image_width >= 32, "image must be at least 32x32 (5 poolings)")
         need(len(self.image_mean) == 3 and len(self.image_std) == 3 and min(self.image_std) > 0, "image_mean/std need 3 values, std > 0")
@@ -124,7 +141,7 @@ class PLOPConfig:
              "accel_prior_steps needs a polynomial degree >= 2 (accel_prior_steps=0: the constant-velocity prior)")
         need(self.gap_fill in ("linear", "hold"), f"gap_fill must be 'linear' or 'hold', got {self.gap_fill!r}")
         need(self.image_resize in ("area", "linear"), f"image_resize must be 'area' or 'linear', got {self.image_resize!r}")
-        need(all(w >= 1 for w in self.vgg_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")
+        need(all(w >= 1 for w in self.image_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")
 
     # Derived geometry.
     @property
@@ -159,12 +176,13 @@ class PLOPConfig:
         return len(self.seg_classes)
 
     @property
-    def vgg_stage_sizes(self) -> tuple[tuple[int, int], ...]:
-        """Spatial size after each of the 5 VGG poolings (floor halving)."""
+    def image_stage_sizes(self) -> tuple[tuple[int, int], ...]:
+        """Spatial size (h, w) of each of the 5 image-encoder stage outputs, finest first (H/2 .. H/32)."""
+        ceil = IMAGE_BACKBONES[self.image_backbone] == "ceil"
         h, w = self.image_height, self.image_width
         sizes = []
         for _ in range(5):
-            h, w = h // 2, w // 2
+            h, w = ((h + 1) // 2, (w + 1) // 2) if ceil else (h // 2, w // 2)
             sizes.append((h, w))
         return tuple(sizes)
 
@@ -188,6 +206,10 @@ class PLOPConfig:
         if not isinstance(data, dict):
             raise ConfigError(f"a config must be a JSON object, got {type(data).__name__}")
         known = {f.name: f for f in dataclasses.fields(cls)}
+        both = [k for k in LEGACY_FIELDS if k in data and LEGACY_FIELDS[k] in data]
+        if both:
+            raise ConfigError(f"config has both {both[0]!r} (version 1) and {LEGACY_FIELDS[both[0]]!r}; keep one")
+        data = {LEGACY_FIELDS.get(k, k): v for k, v in data.items()}
         unknown = sorted(set(data) - set(known))
         if unknown:
             raise ConfigError(f"unknown config fields {unknown}; this plop-deploy knows {sorted(known)}")
@@ -238,7 +260,7 @@ PRESETS: dict[str, PLOPConfig] = {
         accel_prior_steps=2,
         image_height=96,
         image_width=176,
-        vgg_widths=(16, 32, 48, 64, 64),
+        image_widths=(16, 32, 48, 64, 64),
         image_code=128,
         image_code_channels=16,
         bev_widths=(12, 24, 32),
@@ -250,13 +272,25 @@ PRESETS: dict[str, PLOPConfig] = {
         nbr_fc=(128, 128),
         seg_widths=(64, 48, 32, 16, 16),
     ),
+    # The paper's resolution, BEV, tracks and heads on a light image encoder, trainable on 2 CPU cores
+    # in 30 minutes (`make edge`): a ResNet-10-style encoder at half the ResNet-18 widths (one basic
+    # block per stage; 0.85 G multiply-adds no-seg against VGG16's 28, benchmarks/backbones.py) and
+    # a narrow segmentation decoder (the paper's runs 4.1 G multiply-adds, mostly at full resolution).
+    "edge": PLOPConfig(
+        name="edge",
+        accel_prior_steps=2,
+        image_backbone="resnet18",
+        image_widths=(32, 32, 64, 128, 256),
+        image_depths=(1, 1, 1, 1, 1),
+        seg_widths=(64, 32, 16, 8, 8),
+    ),
     # For tests: the same graph, as narrow as it goes.
     "tiny": PLOPConfig(
         name="tiny",
         accel_prior_steps=2,
         image_height=64,
         image_width=112,
-        vgg_widths=(4, 8, 8, 16, 16),
+        image_widths=(4, 8, 8, 16, 16),
         image_code=32,
         image_code_channels=4,
         bev_widths=(4, 8, 8),

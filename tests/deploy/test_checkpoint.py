@@ -144,7 +144,7 @@ def test_unknown_format_version_and_foreign_file(tmp_path: Path, saved: tuple[Pa
 def test_weights_not_matching_the_config(tmp_path: Path, saved: tuple[Path, PLOP]) -> None:
     with pytest.raises(ConfigMismatchError, match=r"image_encoder\.stages\.0\.0\.weight.*\(4, 3, 3, 3\).*"
                                                   r"\(16, 3, 3, 3\)"):
-        load_checkpoint(saved[0], config=TINY.replace(vgg_widths=(16, 8, 8, 16, 16)))
+        load_checkpoint(saved[0], config=TINY.replace(image_widths=(16, 8, 8, 16, 16)))
 
     def drop(d):
         del d["state_dict"]["nbr_head.out.bias"]
