@@ -76,6 +76,9 @@ def load_source(checkpoint: str | Path | PLOP) -> tuple[PLOP, dict[str, Any]]:
     model, meta = load_checkpoint(path)
     entry = {"name": path.name, "sha256": bundle_stage.sha256_file(path),
              "step": meta.get("step"), "epoch": meta.get("epoch")}
+    compressed = meta.get("metrics", {}).get("compress")
+    if compressed is not None:  # plop-compress: parameters, multiply-adds and accuracy before / after
+        entry["compress"] = compressed
     return model.eval(), entry
 
 

@@ -1,0 +1,142 @@
+"""Fine-tuning a channel-pruned PLOP, with or without distillation from the unpruned model.
+
+The distillation term compares the student's mixture with the teacher's, mode by mode (the student
+was sliced from the teacher, so mode k of one is mode k of the other), on every agent the batch has
+(the ego of every sample, the neighbours present in ``nbr_mask``):
+
+    L_distill = mean_agents mean_(k, axis, t) |mu_s - mu_t|                     (metres)
+              + mean_agents mean_(k, axis, t) |log sigma_s - log sigma_t|
+              + mean_agents sum_k pi_t (log pi_t - log pi_s)                    (KL(pi_t || pi_s), nats)
+
+with mu the mode means sampled at t = dt .. T dt from the polynomial coefficients. Fine-tuning
+minimises ``plop_loss + distill_weight * L_distill``; ``distill_weight = 0`` is plain fine-tuning (no
+teacher is run).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch.utils.data import DataLoader, Dataset, RandomSampler
+
+from plop_runtime import poly
+from plop_runtime.config import PLOPConfig
+
+from .data.dataset import collate, model_inputs
+from .loss import LossConfig, plop_loss
+from .model import PLOP
+
+
+def _means(coef: torch.Tensor, config: PLOPConfig) -> torch.Tensor:
+    """coef (..., K, 2, D) -> means (..., K, 2, T) at t = dt .. T dt (the runtime's basis)."""
+    basis = torch.from_numpy(poly.basis(poly.time_grid(config.horizon, config.dt), coef.shape[-1]))  # (T, D)
+    return torch.einsum("...d,td->...t", coef, basis.to(coef.dtype))
+
+
+def distill_loss(student: dict[str, torch.Tensor], teacher: dict[str, torch.Tensor], nbr_mask: torch.Tensor,
+                 config: PLOPConfig) -> dict[str, torch.Tensor]:
+    """The three terms of the module docstring and their sum ``distill``, as scalars.
+
+    student / teacher: model outputs (ego_coef (B, K, 2, D), ego_sigma (B, K, 2, T), ego_pi (B, K) and
+    the nbr_* of shape (B, N, ...)); nbr_mask (B, N), 1 where a neighbour is present.
+    """
+    eps = 1e-12
+    weights = {"ego": torch.ones(student["ego_pi"].shape[0], dtype=student["ego_pi"].dtype),
+               "nbr": (nbr_mask > 0.5).to(student["nbr_pi"].dtype)}  # (B,), (B, N)
+    sums = {"mean": 0.0, "sigma": 0.0, "pi": 0.0}
+    agents = 0.0
+    for who, w in weights.items():
+        t_mu = _means(teacher[f"{who}_coef"].detach(), config)  # (..., K, 2, T)
+        s_mu = _means(student[f"{who}_coef"], config)
+        mean = (s_mu - t_mu).abs().mean(dim=(-3, -2, -1))  # (...)
+        sigma = (torch.log(student[f"{who}_sigma"]) - torch.log(teacher[f"{who}_sigma"].detach())).abs().mean(
+            dim=(-3, -2, -1))  # (...)
+        p_t = teacher[f"{who}_pi"].detach()  # (..., K)
+        kl = (p_t * (torch.log(p_t + eps) - torch.log(student[f"{who}_pi"] + eps))).sum(-1)  # (...)
+        sums["mean"] = sums["mean"] + (mean * w).sum()
+        sums["sigma"] = sums["sigma"] + (sigma * w).sum()
+        sums["pi"] = sums["pi"] + (kl * w).sum()
+        agents = agents + w.sum()
+    agents = torch.clamp(torch.as_tensor(agents), min=1.0)
+    parts = {f"distill_{k}": v / agents for k, v in sums.items()}
+    parts["distill"] = parts["distill_mean"] + parts["distill_sigma"] + parts["distill_pi"]
+    return parts
+
+
+@dataclass(frozen=True)
+class FineTuneConfig:
+    """A bounded fine-tuning run: ``steps`` RAdam steps of ``batch_size`` at ``lr`` (cosine decay)."""
+
+    steps: int = 100
+    batch_size: int = 16
+    lr: float = 5e-4
+    distill_weight: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        from .channel_prune import PruneChannelsError
+
+        if self.steps < 0 or self.batch_size < 1 or not self.lr > 0 or self.distill_weight < 0:
+            raise PruneChannelsError(f"fine-tuning needs steps >= 0, batch_size >= 1, lr > 0 and distill_weight "
+                                     f">= 0; got {self}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher: PLOP | None = None,
+              loss_config: LossConfig | None = None, progress: bool = True) -> dict[str, Any]:
+    """Fine-tune ``student`` in place on ``train_set``; with ``teacher`` and ``ft.distill_weight > 0`` the
+    distillation term is added. Returns the mean losses of the first and last tenth of the steps and the time."""
+    from tqdm import tqdm
+
+    from .train import GRAD_CLIP_NORM, clip_gradients, scheduled_lr
+
+    torch.manual_seed(ft.seed)
+    config = student.config
+    use_teacher = teacher is not None and ft.distill_weight > 0
+    if use_teacher:
+        teacher.eval()
+    student.train()
+    student.emit_log_pi = True
+    optimizer = torch.optim.RAdam(student.parameters(), lr=ft.lr)
+    sampler = RandomSampler(train_set, replacement=True, num_samples=max(1, ft.steps * ft.batch_size),
+                            generator=torch.Generator().manual_seed(ft.seed))
+    loader = DataLoader(train_set, batch_size=ft.batch_size, sampler=sampler, collate_fn=collate)
+    history: list[dict[str, float]] = []
+    start = time.perf_counter()
+    for step, batch in enumerate(tqdm(loader, total=ft.steps, desc="fine-tune", disable=not progress)):
+        if step >= ft.steps:
+            break
+        batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        for group in optimizer.param_groups:
+            group["lr"] = scheduled_lr(ft.lr, step, ft.steps)
+        inputs = model_inputs(batch)
+        outputs = student(**inputs)
+        losses = plop_loss(outputs, batch, config, loss_config)
+        total = losses["total"]
+        if use_teacher:
+            with torch.no_grad():
+                target = teacher(**inputs)
+            parts = distill_loss(outputs, target, batch["nbr_mask"], config)
+            losses.update(parts)
+            total = total + ft.distill_weight * parts["distill"]
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        clip_gradients(student, GRAD_CLIP_NORM)
+        optimizer.step()
+        history.append({k: float(v.detach()) for k, v in losses.items()} | {"objective": float(total.detach())})
+    student.emit_log_pi = False
+    student.eval()
+    tenth = max(1, len(history) // 10)
+
+    def mean(rows: list[dict[str, float]]) -> dict[str, float]:
+        keys = rows[0].keys() if rows else ()
+        return {k: sum(r[k] for r in rows) / len(rows) for k in keys if all(math.isfinite(r[k]) for r in rows)}
+
+    return {"steps": len(history), "seconds": round(time.perf_counter() - start, 1), "teacher": use_teacher,
+            "first_tenth": mean(history[:tenth]), "last_tenth": mean(history[-tenth:])}

@@ -1,0 +1,132 @@
+"""Structured channel pruning: a valid narrower PLOP for every backbone, an equal copy at ratio 0, the same
+function when the removed channels were zero, the strongest channels kept, and the distillation loss."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from plop_deploy.channel_prune import (PruneChannelsError, _tensors, channel_groups, importance, narrower_config,
+                                       prune_channels)
+from plop_deploy.distill import distill_loss
+from plop_deploy.model import BACKBONES, PLOP
+from plop_runtime.config import PLOPConfig
+
+TINY = PLOPConfig.preset("tiny").replace(image_widths=(8, 8, 16, 16, 16), seg_widths=(16, 16, 8, 8, 8))
+
+
+def model_for(backbone: str, seed: int = 0) -> PLOP:
+    torch.manual_seed(seed)
+    model = PLOP(TINY.replace(image_backbone=backbone, image_depths=(2, 2, 2, 1, 2))).eval()
+    with torch.no_grad():  # batch norms with non-trivial statistics, as a trained model has
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    return model
+
+
+@pytest.mark.parametrize("backbone", sorted(BACKBONES))
+@pytest.mark.parametrize("ratio", [0.25, 0.5, 0.75])
+def test_pruned_graph_is_a_valid_narrower_plop(backbone, ratio):
+    model = model_for(backbone)
+    student, report = prune_channels(model, ratio, multiple=4)
+    cfg = student.config
+    assert cfg == narrower_config(model.config, ratio, multiple=4)
+    assert all(a <= b for a, b in zip(cfg.image_widths + cfg.seg_widths, model.config.image_widths + model.config.seg_widths))
+    assert cfg.image_widths != model.config.image_widths
+    assert report.params_after < report.params_before and report.macs_after < report.macs_before
+    assert report.params_after == student.num_parameters()
+    out = student(**student.example_inputs(batch=2, neighbours=3))
+    assert all(torch.isfinite(v).all() for v in out.values())
+    # An ordinary model of its config: the state dict loads strictly into a fresh PLOP(cfg).
+    PLOP(cfg).load_state_dict(student.state_dict(), strict=True)
+
+
+@pytest.mark.parametrize("backbone", sorted(BACKBONES))
+def test_ratio_zero_is_an_equal_copy(backbone):
+    model = model_for(backbone)
+    student, _ = prune_channels(model, 0.0)
+    assert student.config.image_widths == model.config.image_widths
+    for key, value in model.state_dict().items():
+        assert torch.equal(student.state_dict()[key], value), key
+    feeds = model.example_inputs(batch=2, neighbours=3)
+    a, b = model(**feeds), student(**feeds)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def zero_weakest(model: PLOP, ratio: float, multiple: int) -> None:
+    """Zero the output of the channels each group loses at ``ratio``: producers' weights and biases (batch
+    norm scale and shift), so each removed channel carries exactly 0 into every reader."""
+    small = PLOP(narrower_config(model.config, ratio, multiple))
+    sizes = {g.name: g.size for g in channel_groups(small)}
+    generator = torch.Generator().manual_seed(1)
+    state = model.state_dict()
+    with torch.no_grad():
+        for g in channel_groups(model):
+            drop = torch.randperm(g.size, generator=generator)[: g.size - sizes[g.name]]
+            for member in g.members:
+                if member.side == "out":
+                    for key, dim in _tensors(model, member):
+                        if not key.endswith(("running_mean", "running_var")):
+                            state[key].index_fill_(dim, drop, 0.0)
+
+
+@pytest.mark.parametrize("backbone", sorted(BACKBONES))
+def test_removing_zero_channels_keeps_the_function(backbone):
+    model = model_for(backbone, seed=3)
+    zero_weakest(model, 0.5, multiple=4)
+    student, _ = prune_channels(model, 0.5, multiple=4)  # the zeroed channels score 0: they go
+    feeds = model.example_inputs(batch=2, neighbours=3)
+    with torch.no_grad():
+        a, b = model(**feeds), student(**feeds)
+    for name in a:
+        # Equal up to float summation order: the sums lose only terms that are exactly 0.
+        torch.testing.assert_close(b[name], a[name], rtol=1e-5, atol=1e-5, msg=name)
+
+
+def test_importance_keeps_the_strongest_filters():
+    model = model_for("vgg16")
+    group = next(g for g in channel_groups(model) if g.name == "image.0.0")
+    conv = model.image_encoder.stages[0][0]
+    with torch.no_grad():
+        conv.weight.mul_(0.01)
+        conv.weight[[1, 5]] *= 1000.0
+    l1 = conv.weight.detach().abs().flatten(1).sum(1).double()
+    torch.testing.assert_close(importance(model, group), l1 / l1.mean())
+    student, _ = prune_channels(model, 0.75, multiple=1)  # 8 -> 2 channels: the two strong ones
+    torch.testing.assert_close(student.image_encoder.stages[0][0].weight, conv.weight[[1, 5]])
+
+
+def test_bad_ratio_says_what_to_do():
+    with pytest.raises(PruneChannelsError, match=r"in \[0, 1\), got 1.0; 0.5 removes half"):
+        prune_channels(model_for("vgg16"), 1.0)
+
+
+def test_distillation_loss_by_hand():
+    cfg = PLOPConfig.preset("tiny").replace(num_modes=2, horizon=2, degree=1, dt=0.5, accel_prior_steps=0)
+    # One sample, one neighbour present and one absent; degree 1: mean(t) = a * t, t = 0.5, 1.0.
+    ego_coef_t = torch.tensor([[[[1.0], [0.0]], [[0.0], [2.0]]]])  # (1, K=2, 2, D=1)
+    ego_coef_s = ego_coef_t + torch.tensor([[[[1.0], [0.0]], [[0.0], [0.0]]]])  # mode 0 x: +1 m/s
+    sigma_t = torch.ones(1, 2, 2, 2)
+    sigma_s = sigma_t * math.e  # |log ratio| = 1 everywhere
+    pi_t, pi_s = torch.tensor([[0.5, 0.5]]), torch.tensor([[0.25, 0.75]])
+    teacher = {"ego_coef": ego_coef_t, "ego_sigma": sigma_t, "ego_pi": pi_t,
+               "nbr_coef": torch.zeros(1, 2, 2, 2, 1), "nbr_sigma": torch.ones(1, 2, 2, 2, 2),
+               "nbr_pi": torch.full((1, 2, 2), 0.5)}
+    student = {"ego_coef": ego_coef_s, "ego_sigma": sigma_s, "ego_pi": pi_s,
+               "nbr_coef": torch.zeros(1, 2, 2, 2, 1), "nbr_sigma": torch.ones(1, 2, 2, 2, 2),
+               "nbr_pi": torch.full((1, 2, 2), 0.5)}
+    student["nbr_coef"][0, 1] = 100.0  # the absent neighbour: ignored
+    parts = distill_loss(student, teacher, torch.tensor([[1.0, 0.0]]), cfg)
+    # Ego mean error: mode 0 x off by 0.5 and 1.0 m, 3 other (mode, axis) rows exact: 1.5 / 8 values.
+    # Two agents (ego, neighbour 0), the neighbour exact: mean over agents halves each term.
+    torch.testing.assert_close(parts["distill_mean"], torch.tensor(1.5 / 8 / 2))
+    torch.testing.assert_close(parts["distill_sigma"], torch.tensor((1.0 + 0.0) / 2))
+    kl = 0.5 * math.log(0.5 / 0.25) + 0.5 * math.log(0.5 / 0.75)
+    torch.testing.assert_close(parts["distill_pi"], torch.tensor(kl / 2), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(parts["distill"], parts["distill_mean"] + parts["distill_sigma"] + parts["distill_pi"])
