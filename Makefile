@@ -15,7 +15,7 @@ TORCH_VARIANT ?= cpu
 TORCH_INDEX ?= https://download.pytorch.org/whl/$(TORCH_VARIANT)
 TORCH_REQ := torch==$(TORCH_VERSION)$(if $(TORCH_VARIANT),+$(TORCH_VARIANT))
 
-.PHONY: setup all test test-slow soak bench clean
+.PHONY: setup all test test-slow soak bench edge clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -54,6 +54,11 @@ TORCHAO_REQ ?= torchao==0.18.0
 bench: setup
 	$(BIN)/python -c 'import torchao' 2>/dev/null || $(BIN)/pip install "$(TORCHAO_REQ)"
 	BIN=$(BIN) benchmarks/run_paper.sh $(WORK)
+
+# The edge preset (issue 11) at 224 x 400 on 2 cores, at most 30 minutes (after `make all`):
+# WORK/edge/edge.pt and its test-split report beside constant velocity.
+edge: setup
+	BIN=$(BIN) scripts/edge.sh $(WORK)
 
 clean:
 	rm -rf $(VENV) $(WORK)
