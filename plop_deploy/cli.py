@@ -69,6 +69,9 @@ def _train_parser() -> argparse.ArgumentParser:
                         "DEFAULT_AUGMENT)")
     p.add_argument("--weight-decay", type=float, default=0.0,
                    help="RAdam's decoupled (AdamW-style) weight decay (default 0)")
+    p.add_argument("--departure-init", type=float, default=None,
+                   help="a fresh model's coefficient rows start at this fraction of the default init, so every "
+                        "mode starts near the motion prior (default: plop_deploy.train.DEPARTURE_INIT_GAIN)")
     p.add_argument("--no-refit", action="store_true",
                    help="keep the mixture weights as trained (default: refit them to the best checkpoint's final "
                         "means on the validation split)")
@@ -78,10 +81,11 @@ def _train_parser() -> argparse.ArgumentParser:
 
 def _run_train(args: argparse.Namespace) -> None:
     from .loss import LossConfig
-    from .train import DEFAULT_AUGMENT, train
+    from .train import DEFAULT_AUGMENT, DEPARTURE_INIT_GAIN, train
 
     result = train(args.data, _config(args.config), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                    augment=DEFAULT_AUGMENT if args.augment is None else args.augment, weight_decay=args.weight_decay,
+                   departure_init=DEPARTURE_INIT_GAIN if args.departure_init is None else args.departure_init,
                    out=args.out, resume=args.resume, seed=args.seed, max_steps=args.max_steps,
                    num_workers=args.workers, progress=not args.no_progress,
                    refit_weights=not args.no_refit,

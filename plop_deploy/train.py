@@ -56,6 +56,13 @@ FALLBACK_LR = 1e-3
 # steps (before its variance rectification starts) are plain momentum SGD: unclipped, lr 1e-3 blows
 # the weights up to Inf within three steps. Later, small sigmas give rare spikes of the same kind.
 GRAD_CLIP_NORM = 100.0
+# A fresh model's coefficient rows (weights and biases of each head's last layer that give the
+# polynomial departures from the motion prior) start at this fraction of PyTorch's default init, so
+# every mode starts near the prior (within centimetres instead of metres at the horizon) while the
+# modes still differ, which is what lets them specialise. 1.0 keeps the default init. Measured
+# (small preset, main job's data, CA prior, 3 epochs, val split): 0.1 against 1.0 gave ego confADE
+# 0.554 / 0.588 m, ego MR_1 0.287 / 0.407, neighbour confADE 0.508 / 0.550 m.
+DEPARTURE_INIT_GAIN = 0.1
 # Training-sample augmentation by default (plop_deploy.data.augment; --augment none turns it off).
 DEFAULT_AUGMENT = "none"
 
@@ -181,6 +188,15 @@ def clip_gradients(model: PLOP, max_norm: float) -> tuple[float, float]:
     return clip(rest), clip(logit_grads)
 
 
+@torch.no_grad()
+def scale_departures(model: PLOP, gain: float) -> None:
+    """Scale, in place, the rows of every head's last layer that output the polynomial coefficients."""
+    for head in model.mixture_heads():
+        rows = slice(0, head.k * 2 * head.d)  # the coefficients come first in the layer's output
+        head.out.weight[rows] *= gain
+        head.out.bias[rows] *= gain
+
+
 def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
                config: PLOPConfig, loss_config: LossConfig | None = None) -> dict[str, float]:
     """One optimizer step on ``batch`` (tensors already on the model's device); returns the losses."""
@@ -196,7 +212,8 @@ def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: di
 def train(data_dir: str | Path, config: PLOPConfig | str, *, epochs: int, batch_size: int, lr: float | None = None,
           out: str | Path, resume: bool = False, seed: int = 0, max_steps: int | None = None, num_workers: int = 0,
           progress: bool = True, loss_config: LossConfig | None = None, refit_weights: bool = True,
-          augment: str = DEFAULT_AUGMENT, weight_decay: float = 0.0) -> dict[str, Any]:
+          augment: str = DEFAULT_AUGMENT, weight_decay: float = 0.0,
+          departure_init: float = DEPARTURE_INIT_GAIN) -> dict[str, Any]:
     """Train on the "train" split of ``data_dir``, validating on its "val" split; see :func:`train_on_datasets`.
 
     config: a PLOPConfig or a preset name ("tiny", "small", "paper"). augment: "mirror" (each
@@ -213,14 +230,15 @@ def train(data_dir: str | Path, config: PLOPConfig | str, *, epochs: int, batch_
     return train_on_datasets(train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
                              resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
                              progress=progress, loss_config=loss_config, refit_weights=refit_weights,
-                             weight_decay=weight_decay, augment=augment)
+                             weight_decay=weight_decay, augment=augment, departure_init=departure_init)
 
 
 def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
                       batch_size: int, lr: float | None = None, out: str | Path, resume: bool = False, seed: int = 0,
                       max_steps: int | None = None, num_workers: int = 0, progress: bool = True,
                       loss_config: LossConfig | None = None, refit_weights: bool = True,
-                      weight_decay: float = 0.0, augment: str = "none") -> dict[str, Any]:
+                      weight_decay: float = 0.0, augment: str = "none",
+                      departure_init: float = DEPARTURE_INIT_GAIN) -> dict[str, Any]:
     """Train ``PLOP(config)`` on map-style datasets of sample dicts (the batch layout of plop_deploy.loss).
 
     epochs: total epochs of the run (a resumed run continues up to it); max_steps: stop after this
@@ -229,6 +247,7 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
     checkpoint's mixture weights to its final means on the validation split (plop_deploy.calibrate);
     the result's "refit" lists the per-head fits. weight_decay: RAdam's decoupled (AdamW-style)
     weight decay. augment: recorded in the checkpoint only (the caller wraps ``train_set``).
+    departure_init: :data:`DEPARTURE_INIT_GAIN` (a fresh model only).
     Returns {"best", "last", "step", "epoch", "best_score", "best_metric", "history", "parameters",
     "seconds", "lr", "threads", "world_size"}; history holds one entry per epoch (or partial epoch)
     with the mean train losses and the validation losses and metrics.
@@ -237,6 +256,8 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
         raise PlopError(f"epochs and batch_size must be >= 1, got {epochs} and {batch_size}")
     if not (math.isfinite(weight_decay) and weight_decay >= 0):
         raise PlopError(f"weight_decay must be a finite number >= 0, got {weight_decay}")
+    if not (math.isfinite(departure_init) and departure_init > 0):
+        raise PlopError(f"departure_init must be a finite number > 0, got {departure_init}")
     if len(train_set) == 0:
         raise DataError("the training split is empty; build samples first (plop-data build)")
     out = Path(out)
@@ -247,7 +268,7 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
         return _run(d, train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
                     resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
                     progress=progress and d.main, loss_config=loss_config, refit_weights=refit_weights,
-                    weight_decay=float(weight_decay), augment=augment)
+                    weight_decay=float(weight_decay), augment=augment, departure_init=float(departure_init))
     finally:
         d.close()
 
@@ -255,7 +276,7 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
 def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
          batch_size: int, lr: float, out: Path, resume: bool, seed: int, max_steps: int | None, num_workers: int,
          progress: bool, loss_config: LossConfig, refit_weights: bool, weight_decay: float,
-         augment: str) -> dict[str, Any]:
+         augment: str, departure_init: float) -> dict[str, Any]:
     from tqdm import tqdm
 
     started = time.perf_counter()
@@ -263,6 +284,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     device = _device(d)
     torch.manual_seed(seed)
     model = PLOP(config).to(device)
+    if not resume:
+        scale_departures(model, departure_init)
     model.emit_log_pi = True  # the loss takes log-softmax weights: modes near 0 keep their gradient
     optimizer = torch.optim.RAdam(model.parameters(), lr=lr, weight_decay=weight_decay,
                                   decoupled_weight_decay=weight_decay > 0)
@@ -310,7 +333,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
         train_meta = {"in_epoch": in_epoch, "best_score": best_score, "best_metric": metric_name,
                       "history": history, "rng_torch": torch.get_rng_state(), "lr": lr, "seed": seed,
                       "batch_size": batch_size, "world_size": d.world, "loss_config": loss_config.to_dict(),
-                      "weight_decay": weight_decay, "augment": augment}
+                      "weight_decay": weight_decay, "augment": augment, "departure_init": departure_init}
         save_checkpoint(path, net, step=step, epoch=epoch, metrics=metrics, train_meta=train_meta,
                         optimizer=optimizer)
         if progress:

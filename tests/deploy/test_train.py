@@ -166,6 +166,34 @@ def test_weight_decay_and_augment_are_recorded_and_resume_keeps_them(tmp_path: P
         _run(tmp_path / "c", weight_decay=-1.0)
 
 
+def test_departure_init_scales_the_coefficient_rows_only() -> None:
+    from plop_deploy.train import scale_departures
+
+    torch.manual_seed(0)
+    model = PLOP(TINY)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    scale_departures(model, 0.1)
+    for head, name in zip(model.mixture_heads(), [f"ego_heads.{i}" for i in range(TINY.num_commands)] + ["nbr_head"]):
+        coef = slice(0, head.k * 2 * head.d)
+        rest = slice(head.k * 2 * head.d, None)
+        for part in ("weight", "bias"):
+            was, now = before[f"{name}.out.{part}"], getattr(head.out, part)
+            torch.testing.assert_close(now[coef], 0.1 * was[coef])
+            assert torch.equal(now[rest], was[rest])  # sigmas and logits keep the default init
+    changed = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed == {f"{n}.out.{p}" for n in [f"ego_heads.{i}" for i in range(TINY.num_commands)] + ["nbr_head"]
+                       for p in ("weight", "bias")}
+    # The departures from the motion prior are exactly 0.1 x those of the default init.
+    x = model.example_inputs(2, 3)
+    fresh = PLOP(TINY)
+    fresh.load_state_dict({n: before[n] for n in before} | {k: v for k, v in fresh.state_dict().items() if k not in before})
+    with torch.no_grad():
+        scaled, default = model(**x)["ego_coef"], fresh(**x)["ego_coef"]
+        scale_departures(fresh, 0.0)
+        prior = fresh(**x)["ego_coef"]
+    torch.testing.assert_close(scaled - prior, 0.1 * (default - prior), atol=1e-5, rtol=1e-4)
+
+
 def test_resume_continues_from_the_saved_step(tmp_path: Path) -> None:
     straight = _run(tmp_path / "a")  # 2 epochs x 2 steps
     assert straight["step"] == 4
