@@ -484,10 +484,12 @@ CONFIG_SCHEMA: dict[str, Any] = {
         "alpha_y": _num(0.0, 1e6), "seg_weight": _num(0.0, 1e6), "gap_fill": {"type": "string", "enum": ["linear", "hold"]},
     },
 }
-# A version-1 config (bundles made before the backbone choice) has vgg_widths / vgg_depths and no
-# image_backbone / image_expansion: PLOPConfig.from_dict reads it as VGG16, so neither form is required.
-_IMAGE_ENCODER = {"image_backbone", "image_widths", "image_depths", "image_expansion", "vgg_widths", "vgg_depths"}
-CONFIG_SCHEMA["required"] = sorted(set(CONFIG_SCHEMA["properties"]) - _IMAGE_ENCODER)
+# Fields a bundle written before they existed lacks: PLOPConfig.from_dict gives a missing field its
+# default, which is the graph such a bundle holds. A version-1 config names the image encoder's
+# widths vgg_widths / vgg_depths (read as VGG16), so neither form is required.
+_NOT_IN_OLD_BUNDLES = {"image_backbone", "image_widths", "image_depths", "image_expansion", "vgg_widths", "vgg_depths",
+                       "accel_prior_steps"}
+CONFIG_SCHEMA["required"] = sorted(set(CONFIG_SCHEMA["properties"]) - _NOT_IN_OLD_BUNDLES)
 
 _TENSOR = {
     "type": "object", "required": ["name", "dtype", "shape"], "additionalProperties": True,

@@ -58,7 +58,8 @@ def test_version_1_config_reads_as_vgg16():
     cfg = PLOPConfig.from_dict(old)
     assert cfg.replace(version=CONFIG_VERSION) == TINY
     assert {k: v.shape for k, v in PLOP(cfg).state_dict().items()} == {k: v.shape for k, v in PLOP(TINY).state_dict().items()}
-    assert not {"vgg_widths", "image_backbone", "image_widths"} & set(CONFIG_SCHEMA["required"])
+    # Bundles written before these fields existed still pass the manifest schema.
+    assert not {"vgg_widths", "image_backbone", "image_widths", "accel_prior_steps"} & set(CONFIG_SCHEMA["required"])
 
 
 def test_round_trip_and_errors():
