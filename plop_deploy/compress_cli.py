@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"weight of the distillation term (default {d.distill_weight})")
     p.add_argument("--no-distill", action="store_true", help="plain fine-tuning: no teacher")
     p.add_argument("--eval-samples", type=int, default=None, help="score on the first N val samples only")
+    p.add_argument("--no-refit", action="store_true", help="keep the fine-tuned mixture weights (default: refit them "
+                                                           "on the val split, as plop-train does)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--json", default=None, help="also write the record here")
     p.add_argument("--no-progress", action="store_true")
@@ -54,6 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             distill_weight=args.distill_weight, seed=args.seed)
         record = compress(args.checkpoint, args.out, data=args.data, ratio=args.ratio, multiple=args.multiple,
                           fine_tune_config=ft, distill=not args.no_distill, eval_samples=args.eval_samples,
+                          refit_weights=not args.no_refit,
                           progress=not args.no_progress)
     except PlopError as exc:
         print(f"error: {exc}", file=sys.stderr)
