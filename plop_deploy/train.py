@@ -49,7 +49,7 @@ from .model import PLOP
 # The rate is the peak of a cosine schedule (LR_WARMUP of the steps linear warm-up, then cosine
 # decay to 0 at the last step): at a constant 3e-3 the small preset reached its best validation
 # scores within two epochs and then oscillated (neighbour minADE 0.47 -> 1.06 -> 0.71 m).
-DEFAULT_LR = {"paper": 1e-5, "small": 2e-3, "tiny": 3e-3}
+DEFAULT_LR = {"paper": 1e-5, "small": 2e-3, "edge": 2e-3, "tiny": 3e-3}  # edge: as scripts/edge.sh measured
 LR_WARMUP = 0.05
 FALLBACK_LR = 1e-3
 # The summed NLL of a far-off initial prediction has gradient norms of ~1e4, and RAdam's first

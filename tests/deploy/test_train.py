@@ -69,7 +69,7 @@ class SyntheticSet(Dataset):
 def test_default_lr_per_preset() -> None:
     assert default_lr(PLOPConfig.preset("paper")) == 1e-5 == DEFAULT_LR["paper"]
     assert default_lr(TINY) == 3e-3
-    assert default_lr(PLOPConfig.preset("small")) == 2e-3
+    assert default_lr(PLOPConfig.preset("small")) == 2e-3 == default_lr(PLOPConfig.preset("edge"))
     assert default_lr(TINY.replace(name="custom")) == 1e-3
 
 
