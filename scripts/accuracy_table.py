@@ -62,8 +62,8 @@ def main() -> int:
     args = p.parse_args()
     reports = []
     for item in args.reports:
-        name, _, path = item.partition("=")
-        if not path:
+        name, _, path = item.rpartition("=")  # names may hold "=" ("K = 1=eval.json"), paths rarely do
+        if not name or not path:
             p.error(f"expected NAME=REPORT.json, got {item!r}")
         reports.append((name, json.loads(Path(path).read_text())))
     text = "\n\n".join(f"**{label}**\n\n{table(reports, who)}" for who, label in (("ego", "ego"), ("nbr", "neighbours")))
