@@ -28,8 +28,9 @@ HEADLINE = ("minADE_1", "minFDE_1", "MR_1", "minADE_5", "minFDE_5", "MR_5", "min
             "minADE_{K}_x", "minADE_{K}_y", "minFDE_{K}_x", "minFDE_{K}_y", "count")
 
 
-# Who is scored: the model and two physics baselines.
-SOURCES = ("model", "cv", "ca")
+# The physics baselines scored beside the model: accumulator key and table label.
+BASELINES = (("cv", "CV"), ("ca", "CA"))
+SOURCES = ("model",) + tuple(src for src, _ in BASELINES)
 
 
 def default_ks(config: PLOPConfig) -> tuple[int, ...]:
@@ -58,7 +59,7 @@ class TrajectoryEvaluator:
     def add_agents(self, who: str, means: np.ndarray, pi: np.ndarray, gt: np.ndarray, mask: np.ndarray,
                    past: np.ndarray, groups: np.ndarray, failed: np.ndarray | None = None,
                    commands: np.ndarray | None = None) -> None:
-        """Score M agents of kind ``who`` ("ego" or "nbr") for the model and for constant velocity.
+        """Score M agents of kind ``who`` ("ego" or "nbr") for the model and for each of :data:`BASELINES`.
 
         means (M, K, T, 2), pi (M, K), gt (M, T, 2), mask (M, T), past (M, P, 2), all relative to
         each agent's current position (the last row of past); groups (M,) agents in the scene;
@@ -66,10 +67,11 @@ class TrajectoryEvaluator:
         commands (M,) int, ego only: the navigation command, for the per-command breakdown.
         """
         self.acc[who]["model"].add(means, pi, gt, mask, groups, failed)
-        cv = constant_velocity(past, gt.shape[1], self.config.dt, self.config.cv_steps)  # (M, 1, T, 2)
-        self.acc[who]["cv"].add(cv, np.ones((len(cv), 1)), gt, mask, groups)
-        ca = constant_acceleration(past, gt.shape[1], self.config.dt, ca_steps(self.config))  # (M, 1, T, 2)
-        self.acc[who]["ca"].add(ca, np.ones((len(ca), 1)), gt, mask, groups)
+        horizon, dt = gt.shape[1], self.config.dt
+        baseline = {"cv": constant_velocity(past, horizon, dt, self.config.cv_steps),  # (M, 1, T, 2)
+                    "ca": constant_acceleration(past, horizon, dt, ca_steps(self.config))}  # (M, 1, T, 2)
+        for src, pred in baseline.items():
+            self.acc[who][src].add(pred, np.ones((len(pred), 1)), gt, mask, groups)
         if who == "ego" and commands is not None:
             commands = np.asarray(commands, np.int64).reshape(-1)
             failed = np.zeros(len(commands), bool) if failed is None else np.asarray(failed, bool).reshape(-1)
@@ -77,8 +79,8 @@ class TrajectoryEvaluator:
                 sel = commands == c
                 if sel.any():
                     self.ego_by_command[name]["model"].add(means[sel], pi[sel], gt[sel], mask[sel], failed=failed[sel])
-                    self.ego_by_command[name]["cv"].add(cv[sel], np.ones((int(sel.sum()), 1)), gt[sel], mask[sel])
-                    self.ego_by_command[name]["ca"].add(ca[sel], np.ones((int(sel.sum()), 1)), gt[sel], mask[sel])
+                    for src, pred in baseline.items():
+                        self.ego_by_command[name][src].add(pred[sel], np.ones((int(sel.sum()), 1)), gt[sel], mask[sel])
 
     def add_batch(self, outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> None:
         """outputs: the model's dict; batch: the training batch dict (see plop_deploy.loss.plop_loss)."""
@@ -104,7 +106,7 @@ class TrajectoryEvaluator:
         for who, accs in self.acc.items():
             calibration = accs["model"].calibration()
             out[who] = {"model": {**accs["model"].summary(), "ECE_top": calibration["ece_top"]},
-                        "cv": self._summary(accs["cv"]), "ca": self._summary(accs["ca"])}
+                        **{src: self._summary(accs[src]) for src, _ in BASELINES}}
             out[who]["by_agents_in_scene"] = {src: acc.summary_by_group() for src, acc in accs.items()}
             out[who]["calibration"] = calibration
         out["ego"]["by_command"] = {name: {src: self._summary(acc) for src, acc in accs.items()}
@@ -123,12 +125,12 @@ class TrajectoryEvaluator:
         rows = [r.format(K=k) for r in HEADLINE]
         rows = [r for i, r in enumerate(rows) if r not in rows[:i] and (r in ("count", "ECE_top") or r in metric_names(self.ks))]
         columns = {f"{who} {name}": self._summary(self.acc[who][src])
-                   for who in ("ego", "nbr") for src, name in (("model", model_name), ("cv", "CV"), ("ca", "CA"))}
+                   for who in ("ego", "nbr") for src, name in (("model", model_name),) + BASELINES}
         parts = [format_table(columns, rows, title="Trajectory metrics (m; MR = miss rate at 2 m; "
                                                    "top1_is_best / ECE_top: pi as P(mode is the min-ADE mode))")]
         cmd_rows = ["minADE_1", f"minADE_{k}", "confADE", "MR_1", "top1_is_best", "pi_entropy", "count"]
         cmd_cols = {f"{name} {label}": self._summary(accs[src]) for name, accs in self.ego_by_command.items()
-                    if accs["model"].count for src, label in (("model", model_name), ("cv", "CV"), ("ca", "CA"))}
+                    if accs["model"].count for src, label in (("model", model_name),) + BASELINES}
         if cmd_cols:
             parts.append(format_table(cmd_cols, cmd_rows, title="Ego by navigation command"))
         group_cols = {}
