@@ -35,6 +35,7 @@ def _guard(run: Callable[[argparse.Namespace], None], parser: argparse.ArgumentP
 
 
 def _train_parser() -> argparse.ArgumentParser:
+    from .data.augment import AUGMENTATIONS
     from .loss import OBJECTIVES, PI_SOURCES, LossConfig
 
     p = argparse.ArgumentParser(prog="plop-train", description="Train PLOP on a dataset directory's samples.")
@@ -63,7 +64,7 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--pi-from", default=LossConfig.pi_from, choices=PI_SOURCES,
                    help="what trains the mixture weights: 'mixture' (the objective, plus the best-mode term) or "
                         "'best_mode' (the best-mode term only; the objective sees them detached)")
-    p.add_argument("--augment", default=None, choices=("none", "mirror"),
+    p.add_argument("--augment", default=None, choices=AUGMENTATIONS,
                    help="training-sample augmentation: 'mirror' (each sample mirrored about the ego x axis with "
                         "probability 1/2, left and right commands swapped) or 'none' (default: plop_deploy.train."
                         "DEFAULT_AUGMENT)")
