@@ -134,14 +134,19 @@ def test_torch_export_dynamic_batch_and_neighbours(model: PLOP) -> None:
             torch.testing.assert_close(out[name], ref[name], atol=1e-6, rtol=1e-6)
 
 
+@torch.no_grad()
+def _zero_heads(model: PLOP) -> None:
+    """Zero every head's last layer: each mode is then the motion prior exactly."""
+    for head in model.mixture_heads():
+        head.out.weight.zero_()
+        head.out.bias.zero_()
+
+
 def test_velocity_prior_makes_zero_heads_constant_velocity() -> None:
     """With the heads' last layers zeroed, every mode is the constant-velocity extrapolation exactly."""
     cfg = PLOPConfig.preset("tiny").replace(accel_prior_steps=0)
     model = PLOP(cfg).eval()
-    with torch.no_grad():
-        for head in list(model.ego_heads) + [model.nbr_head]:
-            head.out.weight.zero_()
-            head.out.bias.zero_()
+    _zero_heads(model)
     x = model.example_inputs(2, 3)
     with torch.no_grad():
         out = model(**x)
@@ -162,10 +167,7 @@ def test_acceleration_prior_makes_zero_heads_constant_acceleration() -> None:
 
     cfg = PLOPConfig.preset("tiny").replace(accel_prior_steps=2)
     model = PLOP(cfg).eval()
-    with torch.no_grad():
-        for head in list(model.ego_heads) + [model.nbr_head]:
-            head.out.weight.zero_()
-            head.out.bias.zero_()
+    _zero_heads(model)
     # A track under constant acceleration: p(s) = v0 s + a s^2 / 2 for the past times s <= 0.
     s = -cfg.dt * torch.arange(cfg.ego_past - 1, -1, -1, dtype=torch.float32)  # (P,)
     v0, a = torch.tensor([8.0, -0.5]), torch.tensor([-1.5, 0.25])
