@@ -21,7 +21,6 @@
 set -euo pipefail
 WORK=${1:-work}
 BIN=${BIN:-.venv/bin}
-DATA=$WORK/data
 PAPER=$WORK/paper
 PDATA=$PAPER/data
 DURATION=${DURATION:-6}
@@ -32,13 +31,8 @@ CALIB_SAMPLES=${CALIB_SAMPLES:-32}
 # BUNDLES: which bundles to build and measure (default: the whole matrix), e.g. on a loaded machine
 #   BUNDLES="no-seg-int8 no-seg-int8-s8asym ego-only-int8 full-int8 no-seg-fp32" benchmarks/run_paper.sh
 BUNDLES=${BUNDLES:-"full-fp32 full-int8 no-seg-fp32 no-seg-int8 no-seg-int8-s8asym ego-only-fp32 ego-only-int8"}
-mkdir -p "$PAPER/bundles" "$PDATA"
-[ -d "$DATA/logs" ] || { echo "no drive logs in $DATA: run make all first (or plop-data synth --out $DATA ...)" >&2; exit 2; }
-[ -e "$PDATA/logs" ] || ln -s "$(cd "$DATA" && pwd)/logs" "$PDATA/logs"
-[ -f "$PDATA/dataset.json" ] || cp "$DATA/dataset.json" "$PDATA/dataset.json"
-
-echo "=== samples at 224x400 for the paper preset (into $PDATA)"
-[ -d "$PDATA/samples/224x400" ] || "$BIN/plop-data" build --data "$PDATA" --config paper
+mkdir -p "$PAPER/bundles"
+BIN=$BIN "$(dirname "$0")/../scripts/paper_data.sh" "$WORK" paper
 
 echo "=== paper-preset checkpoint (a few steps; timing only)"
 [ -f "$PAPER/paper.pt" ] || "$BIN/plop-train" --data "$PDATA" --config paper --epochs 1 --max-steps 4 --batch-size 4 \

@@ -11,18 +11,12 @@
 set -euo pipefail
 WORK=${1:-work}
 BIN=${BIN:-.venv/bin}
-DATA=$WORK/data
 PDATA=$WORK/paper/data
 OUT=$WORK/edge
 EPOCHS=${EPOCHS:-6}
 LR=${LR:-2e-3}
-mkdir -p "$OUT" "$PDATA"
-[ -d "$DATA/logs" ] || { echo "no drive logs in $DATA: run make all first" >&2; exit 2; }
-[ -e "$PDATA/logs" ] || ln -s "$(cd "$DATA" && pwd)/logs" "$PDATA/logs"
-[ -f "$PDATA/dataset.json" ] || cp "$DATA/dataset.json" "$PDATA/dataset.json"
-
-echo "=== samples at 224x400 (into $PDATA)"
-[ -d "$PDATA/samples/224x400" ] || "$BIN/plop-data" build --data "$PDATA" --config edge
+mkdir -p "$OUT"
+BIN=$BIN "$(dirname "$0")/paper_data.sh" "$WORK" edge
 
 echo "=== train the edge preset ($EPOCHS epochs, lr $LR)"
 start=$(date +%s)
