@@ -36,6 +36,7 @@ def _guard(run: Callable[[argparse.Namespace], None], parser: argparse.ArgumentP
 
 def _train_parser() -> argparse.ArgumentParser:
     from .data.augment import AUGMENTATIONS
+    from .train import PRECISIONS
     from .loss import OBJECTIVES, PI_SOURCES, LossConfig
 
     p = argparse.ArgumentParser(prog="plop-train", description="Train PLOP on a dataset directory's samples.")
@@ -76,13 +77,17 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-refit", action="store_true",
                    help="keep the mixture weights as trained (default: refit them to the best checkpoint's final "
                         "means on the validation split)")
+    p.add_argument("--precision", default=None, choices=PRECISIONS,
+                   help="training steps' precision: 'bf16' runs the convolutional encoders under autocast (heads, "
+                        "loss and validation stay float32), 'auto' picks bf16 on CPUs with AMX / AVX-512 BF16 "
+                        "(default: plop_deploy.train.DEFAULT_PRECISION, fp32)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def _run_train(args: argparse.Namespace) -> None:
     from .loss import LossConfig
-    from .train import DEFAULT_AUGMENT, DEPARTURE_INIT_GAIN, train
+    from .train import DEFAULT_AUGMENT, DEFAULT_PRECISION, DEPARTURE_INIT_GAIN, train
 
     result = train(args.data, _config(args.config), epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                    augment=DEFAULT_AUGMENT if args.augment is None else args.augment, weight_decay=args.weight_decay,
@@ -90,12 +95,14 @@ def _run_train(args: argparse.Namespace) -> None:
                    out=args.out, resume=args.resume, seed=args.seed, max_steps=args.max_steps,
                    num_workers=args.workers, progress=not args.no_progress,
                    refit_weights=not args.no_refit,
+                   precision=DEFAULT_PRECISION if args.precision is None else args.precision,
                    loss_config=LossConfig(objective=args.loss, mode_weight=args.mode_weight,
                                           pi_from=args.pi_from, top_weight=args.top_weight,
                                           mode_temperature=args.mode_temperature,
                                           anchor_weight=args.anchor_weight))
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun every rank returns; one prints
-        print(f"trained {result['step']} steps ({result['epoch']} epoch(s)) in {result['seconds']:.1f} s; "
+        print(f"trained {result['step']} steps ({result['epoch']} epoch(s), {result['precision']}) in "
+              f"{result['seconds']:.1f} s; "
               f"best {result['best_metric']} = {result['best_score']:.4f} -> {result['best']}")
 
 

@@ -288,6 +288,10 @@ class PLOP(nn.Module):
     """
 
     output_names = OUTPUT_NAMES
+    # The submodules that read the camera image, directly or through its code (image encoder -> image
+    # code -> ego heads; encoder -> segmentation decoder). The BEV encoder, the track encoders and the
+    # neighbour head never see it: channel pruning (plop_deploy.channel_prune) narrows only this path.
+    image_path = ("image_encoder", "image_code", "ego_heads", "seg_decoder")
 
     def __init__(self, config: PLOPConfig) -> None:
         super().__init__()
@@ -317,6 +321,11 @@ class PLOP(nn.Module):
         if cfg.degree >= 2:
             e_quad[-2] = 1.0
         self.register_buffer("e_quad", e_quad, persistent=False)
+        # Training may run the convolutional encoders and the segmentation decoder under CPU autocast
+        # (torch.bfloat16: AMX / AVX-512 BF16 kernels, plop_deploy.train --precision); the track
+        # encoders, the heads and the motion prior stay float32, and so does every output. None (the
+        # default, and always for export and evaluation) is the plain float32 graph.
+        self.encoder_dtype: torch.dtype | None = None
 
     def velocity(self, track: torch.Tensor) -> torch.Tensor:
         """Mean velocity over the last ``velocity_prior_steps`` steps: track (..., P, 2) -> (..., 2) m/s."""
@@ -345,9 +354,15 @@ class PLOP(nn.Module):
 
     def forward(self, image: torch.Tensor, bev: torch.Tensor, ego_past: torch.Tensor, command: torch.Tensor,
                 nbr_past: torch.Tensor, nbr_mask: torch.Tensor) -> dict[str, torch.Tensor]:
-        feats = self.image_encoder(image)  # 5 x (B, C_i, H_i, W_i)
+        if self.encoder_dtype is None:
+            feats = self.image_encoder(image)  # 5 x (B, C_i, H_i, W_i)
+            bev_code = self.bev_encoder(bev)  # (B, Cb)
+        else:
+            with torch.autocast("cpu", dtype=self.encoder_dtype):
+                feats = self.image_encoder(image)
+                bev_code = self.bev_encoder(bev)
+            feats, bev_code = [f.float() for f in feats], bev_code.float()
         img_code = self.image_code(feats[-1])  # (B, Ci)
-        bev_code = self.bev_encoder(bev)  # (B, Cb)
         ego_code = self.ego_encoder(ego_past)  # (B, He)
 
         # Every command's stack runs; a one-hot selects the commanded one (no data-dependent branch).
@@ -369,7 +384,11 @@ class PLOP(nn.Module):
         if self.has_prior:
             nbr_coef = nbr_coef + self.motion_prior(tracks)[:, :, None]  # (B, N, K, 2, D)
 
-        seg_logits = self.seg_decoder(feats)  # (B, classes, H, W)
+        if self.encoder_dtype is None:
+            seg_logits = self.seg_decoder(feats)  # (B, classes, H, W)
+        else:
+            with torch.autocast("cpu", dtype=self.encoder_dtype):
+                seg_logits = self.seg_decoder(feats).float()
         out = {"ego_coef": ego_coef, "ego_sigma": ego_sigma, "ego_pi": torch.softmax(ego_logits, dim=-1),
                "nbr_coef": nbr_coef, "nbr_sigma": nbr_sigma, "nbr_pi": torch.softmax(nbr_logits, dim=-1),
                "seg_logits": seg_logits}

@@ -65,6 +65,38 @@ GRAD_CLIP_NORM = 100.0
 DEPARTURE_INIT_GAIN = 0.1
 # Training-sample augmentation by default (plop_deploy.data.augment; --augment none turns it off).
 DEFAULT_AUGMENT = "none"
+# Training precision (--precision): "bf16" runs the convolutional encoders and the segmentation
+# decoder under autocast (PLOP.encoder_dtype; the track encoders, heads, motion prior, loss and
+# optimizer stay float32), "auto" is bf16 on a CPU with native BF16 kernels (AMX or AVX-512 BF16)
+# and fp32 elsewhere. Validation always runs in float32, the precision that is exported. Measured
+# (edge preset, 224 x 400, batch 16, 2 cores of an AMX Xeon): 2.6 s per step in fp32, 1.0 s in bf16.
+PRECISIONS = ("fp32", "bf16", "auto")
+DEFAULT_PRECISION = "fp32"
+_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def cpu_has_native_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool:
+    """Whether the CPU advertises AMX-BF16 or AVX-512 BF16 (False where /proc/cpuinfo cannot be read)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return False
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    return any(flag in flags for flag in _BF16_FLAGS)
+
+
+def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
+    """"fp32" or "bf16" for ``precision`` (one of :data:`PRECISIONS`) on ``device``."""
+    if precision not in PRECISIONS:
+        raise PlopError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        return "bf16" if torch.device(device).type == "cpu" and cpu_has_native_bf16() else "fp32"
+    return precision
+
+
+def encoder_dtype(precision: str) -> torch.dtype | None:
+    """PLOP.encoder_dtype for a resolved precision ("fp32" -> None, "bf16" -> torch.bfloat16)."""
+    return torch.bfloat16 if precision == "bf16" else None
 
 
 def default_lr(config: PLOPConfig) -> float:
@@ -213,7 +245,7 @@ def train(data_dir: str | Path, config: PLOPConfig | str, *, epochs: int, batch_
           out: str | Path, resume: bool = False, seed: int = 0, max_steps: int | None = None, num_workers: int = 0,
           progress: bool = True, loss_config: LossConfig | None = None, refit_weights: bool = True,
           augment: str = DEFAULT_AUGMENT, weight_decay: float = 0.0,
-          departure_init: float = DEPARTURE_INIT_GAIN) -> dict[str, Any]:
+          departure_init: float = DEPARTURE_INIT_GAIN, precision: str = DEFAULT_PRECISION) -> dict[str, Any]:
     """Train on the "train" split of ``data_dir``, validating on its "val" split; see :func:`train_on_datasets`.
 
     config: a PLOPConfig or a preset name ("tiny", "small", "paper"). augment: "mirror" (each
@@ -230,7 +262,8 @@ def train(data_dir: str | Path, config: PLOPConfig | str, *, epochs: int, batch_
     return train_on_datasets(train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
                              resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
                              progress=progress, loss_config=loss_config, refit_weights=refit_weights,
-                             weight_decay=weight_decay, augment=augment, departure_init=departure_init)
+                             weight_decay=weight_decay, augment=augment, departure_init=departure_init,
+                             precision=precision)
 
 
 def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
@@ -238,7 +271,8 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
                       max_steps: int | None = None, num_workers: int = 0, progress: bool = True,
                       loss_config: LossConfig | None = None, refit_weights: bool = True,
                       weight_decay: float = 0.0, augment: str = "none",
-                      departure_init: float = DEPARTURE_INIT_GAIN) -> dict[str, Any]:
+                      departure_init: float = DEPARTURE_INIT_GAIN,
+                      precision: str = DEFAULT_PRECISION) -> dict[str, Any]:
     """Train ``PLOP(config)`` on map-style datasets of sample dicts (the batch layout of plop_deploy.loss).
 
     epochs: total epochs of the run (a resumed run continues up to it); max_steps: stop after this
@@ -247,7 +281,8 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
     checkpoint's mixture weights to its final means on the validation split (plop_deploy.calibrate);
     the result's "refit" lists the per-head fits. weight_decay: RAdam's decoupled (AdamW-style)
     weight decay. augment: recorded in the checkpoint only (the caller wraps ``train_set``).
-    departure_init: :data:`DEPARTURE_INIT_GAIN` (a fresh model only).
+    departure_init: :data:`DEPARTURE_INIT_GAIN` (a fresh model only). precision: one of
+    :data:`PRECISIONS` for the training steps (validation is float32).
     Returns {"best", "last", "step", "epoch", "best_score", "best_metric", "history", "parameters",
     "seconds", "lr", "threads", "world_size"}; history holds one entry per epoch (or partial epoch)
     with the mean train losses and the validation losses and metrics.
@@ -260,6 +295,8 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
         raise PlopError(f"departure_init must be a finite number > 0, got {departure_init}")
     if len(train_set) == 0:
         raise DataError("the training split is empty; build samples first (plop-data build)")
+    if precision not in PRECISIONS:
+        raise PlopError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
     out = Path(out)
     lr = default_lr(config) if lr is None else float(lr)
     loss_config = LossConfig() if loss_config is None else loss_config
@@ -268,7 +305,8 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
         return _run(d, train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,
                     resume=resume, seed=seed, max_steps=max_steps, num_workers=num_workers,
                     progress=progress and d.main, loss_config=loss_config, refit_weights=refit_weights,
-                    weight_decay=float(weight_decay), augment=augment, departure_init=float(departure_init))
+                    weight_decay=float(weight_decay), augment=augment, departure_init=float(departure_init),
+                    precision=precision)
     finally:
         d.close()
 
@@ -276,7 +314,7 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
 def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConfig, *, epochs: int,
          batch_size: int, lr: float, out: Path, resume: bool, seed: int, max_steps: int | None, num_workers: int,
          progress: bool, loss_config: LossConfig, refit_weights: bool, weight_decay: float,
-         augment: str, departure_init: float) -> dict[str, Any]:
+         augment: str, departure_init: float, precision: str) -> dict[str, Any]:
     from tqdm import tqdm
 
     started = time.perf_counter()
@@ -287,6 +325,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     if not resume:
         scale_departures(model, departure_init)
     model.emit_log_pi = True  # the loss takes log-softmax weights: modes near 0 keep their gradient
+    precision = resolve_precision(precision, device)
     optimizer = torch.optim.RAdam(model.parameters(), lr=lr, weight_decay=weight_decay,
                                   decoupled_weight_decay=weight_decay > 0)
     step, epoch, in_epoch = 0, 0, 0
@@ -333,7 +372,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
         train_meta = {"in_epoch": in_epoch, "best_score": best_score, "best_metric": metric_name,
                       "history": history, "rng_torch": torch.get_rng_state(), "lr": lr, "seed": seed,
                       "batch_size": batch_size, "world_size": d.world, "loss_config": loss_config.to_dict(),
-                      "weight_decay": weight_decay, "augment": augment, "departure_init": departure_init}
+                      "weight_decay": weight_decay, "augment": augment, "departure_init": departure_init,
+                      "precision": precision}
         save_checkpoint(path, net, step=step, epoch=epoch, metrics=metrics, train_meta=train_meta,
                         optimizer=optimizer)
         if progress:
@@ -347,6 +387,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
         sums: dict[str, float] = {}
         seen = 0
         net.train()
+        model.encoder_dtype = encoder_dtype(precision)
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", total=steps_per_epoch, initial=in_epoch,
                    disable=not progress, dynamic_ncols=True)
         for batch in bar:
@@ -364,6 +405,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
                 stopped = True
                 break
         bar.close()
+        model.encoder_dtype = None  # validate (and save) the float32 graph that is exported
         if in_epoch >= steps_per_epoch:
             epoch, in_epoch = epoch + 1, 0
         record: dict[str, Any] = {"epoch": epoch, "step": step, "train": {k: v / max(seen, 1) for k, v in sums.items()}}
@@ -400,7 +442,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     return {"best": str(out), "last": str(last_path(out)), "step": step, "epoch": epoch, "best_score": best_score,
             "best_metric": metric_name, "history": history, "parameters": model.num_parameters(),
             "seconds": time.perf_counter() - started, "lr": lr, "threads": threads, "world_size": d.world,
-            "loss_config": loss_config.to_dict(), "refit": refit}
+            "loss_config": loss_config.to_dict(), "refit": refit, "precision": precision}
 
 
 def _refit_best(out: Path, val_set: Dataset, config: PLOPConfig, loss_config: LossConfig,

@@ -313,3 +313,45 @@ def test_clis_report_errors_with_status_2(tmp_path: Path, capsys: pytest.Capture
     assert "unknown preset 'huge'" in capsys.readouterr().err
     assert data_main(["build", "--data", str(tmp_path), "--config", "tiny", "--no-progress"]) == 2
     assert capsys.readouterr().err.startswith("error: ")
+
+
+def test_bf16_precision_trains_the_encoders_in_bf16_and_saves_a_float32_model(tmp_path: Path) -> None:
+    model = PLOP(TINY).eval()
+    inputs = model_inputs(collate([SyntheticSet(2)[i] for i in range(2)]))
+    with torch.no_grad():
+        plain = model(**inputs)
+        model.encoder_dtype = torch.bfloat16
+        mixed = model(**inputs)
+        model.encoder_dtype = None
+        again = model(**inputs)
+    for name, value in plain.items():
+        assert torch.equal(again[name], value)  # None is the float32 graph, unchanged by the switch
+        assert mixed[name].dtype == torch.float32  # every output stays float32
+        assert not torch.equal(mixed[name], value)  # the encoders really ran in bf16 ...
+        assert torch.allclose(mixed[name], value, rtol=0.1, atol=0.1)  # ... and agree to bf16's precision
+
+    result = _run(tmp_path, epochs=1, refit_weights=False, precision="bf16")
+    _, meta = load_checkpoint(result["last"])
+    assert result["precision"] == meta["train"]["precision"] == "bf16"
+    loaded, _ = load_checkpoint(result["best"])
+    assert loaded.encoder_dtype is None and all(p.dtype == torch.float32 for p in loaded.parameters())
+    assert math.isfinite(result["history"][-1]["train"]["total"])
+    with pytest.raises(PlopError, match="precision must be one of"):
+        _run(tmp_path / "x", precision="fp16")
+
+
+def test_auto_precision_follows_the_cpu_flags(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from plop_deploy import train as train_module
+
+    amx = tmp_path / "amx"
+    amx.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f amx_bf16 amx_tile\n")
+    avx2 = tmp_path / "avx2"
+    avx2.write_text("processor\t: 0\nflags\t\t: fpu avx2 fma\n")
+    assert train_module.cpu_has_native_bf16(amx) and not train_module.cpu_has_native_bf16(avx2)
+    assert not train_module.cpu_has_native_bf16(tmp_path / "missing")
+    monkeypatch.setattr(train_module, "cpu_has_native_bf16", lambda: True)
+    assert train_module.resolve_precision("auto") == "bf16"
+    assert train_module.resolve_precision("auto", "cuda") == "fp32"  # CPU autocast only
+    monkeypatch.setattr(train_module, "cpu_has_native_bf16", lambda: False)
+    assert train_module.resolve_precision("auto") == "fp32"
+    assert train_module.resolve_precision("bf16") == "bf16"
