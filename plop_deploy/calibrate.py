@@ -83,10 +83,12 @@ def _collect(model: PLOP, dataset: Dataset, config: PLOPConfig, batch_size: int,
 
 
 def refit_mode_weights(model: PLOP, dataset: Dataset, config: PLOPConfig, *, temperature: float = 0.0,
-                       steps: int = REFIT_STEPS, batch_size: int = 32, progress: bool = False) -> list[HeadFit]:
+                       steps: int = REFIT_STEPS, batch_size: int = 32, progress: bool = False,
+                       heads: tuple[str, ...] | None = None) -> list[HeadFit]:
     """Refit, in place, the logit rows of every head of ``model`` on ``dataset``; returns one HeadFit per head.
 
-    A head without agents in ``dataset`` (a command the split never gives) keeps its rows.
+    A head without agents in ``dataset`` (a command the split never gives) keeps its rows. ``heads``:
+    refit only these ("ego/<command>", "nbr"); the others keep their rows and get no HeadFit.
     """
     if len(dataset) == 0:
         raise DataError("refit_mode_weights: the split is empty; nothing to fit the mixture weights on")
@@ -102,6 +104,8 @@ def refit_mode_weights(model: PLOP, dataset: Dataset, config: PLOPConfig, *, tem
     names = [f"ego/{c}" for c in config.commands] + ["nbr"]
     fits = []
     for i, head in enumerate(model.mixture_heads()):
+        if heads is not None and names[i] not in heads:
+            continue
         feats, targets = data[i]
         if not feats:
             fits.append(HeadFit(names[i], 0, float("nan"), float("nan"), float("nan"), float("nan")))

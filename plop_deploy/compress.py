@@ -24,7 +24,7 @@ from plop_runtime.errors import CheckpointError, DataError
 
 from .channel_prune import prune_channels
 from .checkpoint import load_checkpoint, save_checkpoint
-from .distill import FineTuneConfig, fine_tune
+from .distill import FineTuneConfig, fine_tune, pruned_modules
 from .model import PLOP
 
 log = logging.getLogger("plop_deploy.compress")
@@ -82,13 +82,18 @@ def compress(checkpoint: str | Path, out: str | Path, *, data: str | Path, ratio
     if len(val_set):
         accuracy["teacher"] = _accuracy(teacher, val_set, batch, progress)
         accuracy["pruned"] = _accuracy(student, val_set, batch, progress)
-    run = fine_tune(student, train_set, ft, teacher=teacher if distill else None, progress=progress)
+    trainable = pruned_modules(teacher, student) if ft.freeze_unpruned else None
+    run = fine_tune(student, train_set, ft, teacher=teacher if distill else None, progress=progress,
+                    trainable=trainable)
     if refit_weights and run["steps"] and len(refit_set):
         from .calibrate import refit_mode_weights
         from .loss import LossConfig
 
+        frozen = set(run["frozen"])  # a frozen head keeps the source's weights
+        heads = ((*(f"ego/{c}" for c in student.config.commands),) if "ego_heads" not in frozen else ()) + \
+            (("nbr",) if "nbr_head" not in frozen else ())
         refit_mode_weights(student, refit_set, student.config, temperature=LossConfig().mode_temperature,
-                           progress=progress)
+                           progress=progress, heads=heads)
         run["refit_weights"] = "val"
     if len(val_set):
         accuracy["fine_tuned"] = _accuracy(student, val_set, batch, progress)

@@ -19,6 +19,7 @@ from plop_runtime.errors import PlopError
 
 def build_parser() -> argparse.ArgumentParser:
     from .distill import FineTuneConfig
+    from .train import PRECISIONS
 
     d = FineTuneConfig()
     p = argparse.ArgumentParser(prog="plop-compress", description="Structured channel pruning of a PLOP checkpoint "
@@ -39,7 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-samples", type=int, default=None, help="score on the first N val samples only")
     p.add_argument("--no-refit", action="store_true", help="keep the fine-tuned mixture weights (default: refit them "
                                                            "on the val split, as plop-train does)")
+    p.add_argument("--train-all", action="store_true",
+                   help="fine-tune every layer (default: only the pruned layers and those reading their channels; "
+                        "the rest, e.g. the BEV encoder and the neighbour path, keep the source's weights)")
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--precision", default=d.precision, choices=PRECISIONS,
+                   help="fine-tuning steps' precision, as plop-train's --precision (default fp32)")
     p.add_argument("--json", default=None, help="also write the record here")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -53,7 +59,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         ft = FineTuneConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                            distill_weight=args.distill_weight, seed=args.seed)
+                            distill_weight=args.distill_weight, seed=args.seed, precision=args.precision,
+                            freeze_unpruned=not args.train_all)
         record = compress(args.checkpoint, args.out, data=args.data, ratio=args.ratio, multiple=args.multiple,
                           fine_tune_config=ft, distill=not args.no_distill, eval_samples=args.eval_samples,
                           refit_weights=not args.no_refit,

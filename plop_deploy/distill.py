@@ -69,41 +69,71 @@ def distill_loss(student: dict[str, torch.Tensor], teacher: dict[str, torch.Tens
 
 @dataclass(frozen=True)
 class FineTuneConfig:
-    """A bounded fine-tuning run: ``steps`` RAdam steps of ``batch_size`` at ``lr`` (cosine decay)."""
+    """A bounded fine-tuning run: ``steps`` RAdam steps of ``batch_size`` at ``lr`` (cosine decay);
+    ``precision`` as plop_deploy.train's (the student's and teacher's encoders under bf16 autocast);
+    ``freeze_unpruned``: the submodules pruning left untouched (:func:`pruned_modules`) keep their
+    weights and batch-norm statistics, so fine-tuning cannot drift what it did not cut."""
 
     steps: int = 100
     batch_size: int = 16
     lr: float = 5e-4
     distill_weight: float = 1.0
     seed: int = 0
+    precision: str = "fp32"
+    freeze_unpruned: bool = True
 
     def __post_init__(self) -> None:
         from .channel_prune import PruneChannelsError
 
+        from .train import PRECISIONS
+
         if self.steps < 0 or self.batch_size < 1 or not self.lr > 0 or self.distill_weight < 0:
             raise PruneChannelsError(f"fine-tuning needs steps >= 0, batch_size >= 1, lr > 0 and distill_weight "
                                      f">= 0; got {self}")
+        if self.precision not in PRECISIONS:
+            raise PruneChannelsError(f"precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+def pruned_modules(source: PLOP, pruned: PLOP) -> list[str]:
+    """The top-level submodules of ``pruned`` that pruning can have changed: :attr:`PLOP.image_path`
+    when every submodule whose parameters changed shape lies on it (what plop_deploy.channel_prune
+    cuts), else every submodule."""
+    before = dict(source.named_parameters())
+    changed = {name.split(".")[0] for name, p in pruned.named_parameters() if before[name].shape != p.shape}
+    path = set(PLOP.image_path)
+    return sorted(path if changed <= path else {name for name, _ in pruned.named_children()})
+
+
 def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher: PLOP | None = None,
-              loss_config: LossConfig | None = None, progress: bool = True) -> dict[str, Any]:
+              loss_config: LossConfig | None = None, progress: bool = True,
+              trainable: list[str] | None = None) -> dict[str, Any]:
     """Fine-tune ``student`` in place on ``train_set``; with ``teacher`` and ``ft.distill_weight > 0`` the
-    distillation term is added. Returns the mean losses of the first and last tenth of the steps and the time."""
+    distillation term is added. ``trainable``: the top-level submodules that train (None: all); the
+    others keep their weights and batch-norm statistics. Returns the mean losses of the first and last
+    tenth of the steps, the frozen submodules and the time."""
     from tqdm import tqdm
 
-    from .train import GRAD_CLIP_NORM, clip_gradients, scheduled_lr
+    from .train import GRAD_CLIP_NORM, clip_gradients, encoder_dtype, resolve_precision, scheduled_lr
 
     torch.manual_seed(ft.seed)
     config = student.config
     use_teacher = teacher is not None and ft.distill_weight > 0
+    precision = resolve_precision(ft.precision)
+    student.encoder_dtype = encoder_dtype(precision)
     if use_teacher:
         teacher.eval()
+        teacher.encoder_dtype = encoder_dtype(precision)
+    frozen = [] if trainable is None else [name for name, _ in student.named_children() if name not in trainable]
+    for name in frozen:
+        getattr(student, name).requires_grad_(False)
     student.train()
+    for name in frozen:
+        getattr(student, name).eval()  # batch norms keep their statistics
     student.emit_log_pi = True
-    optimizer = torch.optim.RAdam(student.parameters(), lr=ft.lr)
+    optimizer = torch.optim.RAdam([p for p in student.parameters() if p.requires_grad], lr=ft.lr)
     sampler = RandomSampler(train_set, replacement=True, num_samples=max(1, ft.steps * ft.batch_size),
                             generator=torch.Generator().manual_seed(ft.seed))
     loader = DataLoader(train_set, batch_size=ft.batch_size, sampler=sampler, collate_fn=collate)
@@ -131,6 +161,10 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
         optimizer.step()
         history.append({k: float(v.detach()) for k, v in losses.items()} | {"objective": float(total.detach())})
     student.emit_log_pi = False
+    student.requires_grad_(True)
+    student.encoder_dtype = None
+    if use_teacher:
+        teacher.encoder_dtype = None
     student.eval()
     tenth = max(1, len(history) // 10)
 
@@ -139,4 +173,5 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
         return {k: sum(r[k] for r in rows) / len(rows) for k in keys if all(math.isfinite(r[k]) for r in rows)}
 
     return {"steps": len(history), "seconds": round(time.perf_counter() - start, 1), "teacher": use_teacher,
+            "precision_used": precision, "frozen": frozen,
             "first_tenth": mean(history[:tenth]), "last_tenth": mean(history[-tenth:])}

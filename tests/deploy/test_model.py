@@ -190,3 +190,28 @@ def test_acceleration_prior_makes_zero_heads_constant_acceleration() -> None:
     assert PLOPConfig.from_dict({k: v for k, v in cfg.to_dict().items() if k != "accel_prior_steps"}).accel_prior_steps == 0
     with pytest.raises(ConfigError, match="accel_prior_steps must be in 0..4"):
         PLOPConfig.preset("tiny").replace(accel_prior_steps=5)
+
+
+def test_only_the_image_path_sees_the_image(model: PLOP) -> None:
+    """PLOP.image_path (what channel pruning narrows and its fine-tuning trains) is exactly what the image
+    reaches: another image changes the ego and segmentation outputs, not the neighbours'."""
+    inputs = model.example_inputs(batch=2, neighbours=3)
+    other = dict(inputs, image=torch.randn_like(inputs["image"]))
+    with torch.no_grad():
+        a, b = model(**inputs), model(**other)
+    for name in ("nbr_coef", "nbr_sigma", "nbr_pi"):
+        assert torch.equal(a[name], b[name])
+    for name in ("ego_coef", "ego_pi", "seg_logits"):
+        assert not torch.equal(a[name], b[name])
+    children = {name for name, _ in model.named_children()}
+    assert set(PLOP.image_path) <= children
+    seen = set()
+    handles = [module.register_forward_hook(lambda m, i, o, n=name: seen.add(n))
+               for name in children for module in getattr(model, name).modules()]
+    try:
+        with torch.no_grad():
+            model(**inputs)
+    finally:
+        for h in handles:
+            h.remove()
+    assert set(PLOP.image_path) <= seen  # every listed submodule runs (a stale name would not)

@@ -33,7 +33,8 @@ def test_compress_writes_an_ordinary_checkpoint_that_exports(source, distill, ca
     root, teacher = source
     out = root / f"student-{distill}.pt"
     args = [str(teacher), "--data", str(root / "data"), "--ratio", "0.5", "--multiple", "1", "--out", str(out),
-            "--steps", "2", "--batch-size", "2", "--no-progress"] + ([] if distill else ["--no-distill"])
+            "--steps", "2", "--batch-size", "2", "--no-progress"] + ([] if distill else ["--no-distill", "--precision",
+                                                                                          "bf16"])
     assert compress_main(args) == 0
     printed = json.loads(capsys.readouterr().out)
     model, meta = load_checkpoint(out)
@@ -44,6 +45,17 @@ def test_compress_writes_an_ordinary_checkpoint_that_exports(source, distill, ca
     assert record["prune"]["macs_after"] < record["prune"]["macs_before"]
     assert record["fine_tune"]["steps"] == 2 and record["fine_tune"]["teacher"] is distill
     assert ("distill" in record["fine_tune"]["last_tenth"]) is distill
+    # The plain run fine-tuned under bf16 autocast; either way the saved student is the float32 graph.
+    assert record["fine_tune"]["precision_used"] == ("fp32" if distill else "bf16")
+    assert model.encoder_dtype is None
+    # Only what pruning touched trained: the BEV encoder and the neighbour path are the source's, exactly.
+    frozen = record["fine_tune"]["frozen"]
+    assert {"bev_encoder", "nbr_encoder", "nbr_head", "ego_encoder"} <= set(frozen)
+    assert not {"image_encoder", "image_code", "ego_heads"} & set(frozen)
+    source_model, _ = load_checkpoint(teacher)
+    for name in frozen:
+        for key, value in getattr(source_model, name).state_dict().items():
+            assert torch.equal(getattr(model, name).state_dict()[key], value), (name, key)
     assert set(record["accuracy"]) == {"split", "teacher", "pruned", "fine_tuned"}
     if not distill:
         return
