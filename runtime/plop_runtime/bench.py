@@ -471,6 +471,15 @@ def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
+def isa_cap_note(cpu: dict[str, Any]) -> str | None:
+    """The line every table carries when the run capped the ISA (plop-bench --max-isa), else None."""
+    if not cpu.get("isa_cap"):
+        return None
+    return (f"ISA capped to {cpu['isa_cap']} (ONEDNN_MAX_CPU_ISA; CPU flags {', '.join(cpu.get('native_flags', []))}): "
+            "OpenVINO's and torch's oneDNN kernels are those a CPU of that ISA runs, on this CPU's cores and clock; "
+            "ONNX Runtime (MLAS) dispatches on the real CPU and is not capped")
+
+
 def format_table(report: dict[str, Any]) -> str:
     head, rows = table_rows(report)
     widths = [max(len(str(c)) for c in col) for col in zip(head, *rows)]
@@ -480,8 +489,9 @@ def format_table(report: dict[str, Any]) -> str:
     s = report["settings"]
     out = [f"plop-bench on {cpu['model']} ({', '.join(cpu['flags']) or 'no AVX-512/AMX flags'}), "
            f"cores {s['cores'] or cpu['usable_cores']}, {s['threads']} threads, warm-up {s['warmup']} s, "
-           f"{s['duration']} s per mode and case in {s.get('repeats', 1)} windows", line(head), line(["-" * w for w in widths])]
-    out += [line(r) for r in rows]
+           f"{s['duration']} s per mode and case in {s.get('repeats', 1)} windows"]
+    out += [note for note in (isa_cap_note(cpu),) if note]
+    out += [line(head), line(["-" * w for w in widths])] + [line(r) for r in rows]
     for r in report["results"]:
         k = r.get("kernels") if isinstance(r.get("kernels"), dict) else {}
         if k.get("warning"):
@@ -498,6 +508,7 @@ def format_markdown(report: dict[str, Any]) -> str:
     lines = [f"Machine: {cpu['model']}, flags {', '.join(cpu['flags'])}, cores {report['settings']['cores'] or cpu['usable_cores']}, "
              f"{m['memory_gib']} GiB, clock {m.get('clock_ghz', '?')} GHz ({m.get('clock_source', '?')}); versions: "
              + ", ".join(f"{k} {v}" for k, v in report["versions"].items()), "",
+             *(f"{note}.\n" for note in (isa_cap_note(cpu),) if note),
              "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines) + "\n"

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .bench import TORCH_ENGINES
 from .errors import PlopError
+from .sysinfo import ISA_CAP_ENV, ISA_CAPS
 
 
 def _cores(text: str) -> tuple[int, ...]:
@@ -40,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--torch-peers", default="torch-eager,torch-compile-bf16",
                    help=f"which torch peers --vs-torch runs, from {','.join(TORCH_ENGINES)} (default: eager and "
                         "compile-bf16; the PT2E INT8 peer compiles for minutes and is asked for by the paper matrix)")
+    p.add_argument("--max-isa", default=None, type=str.upper, choices=sorted(ISA_CAPS),
+                   help="cap oneDNN's ISA (OpenVINO and the torch peers) to measure the kernels of a CPU without AMX "
+                        "(or without AVX-512) on this one; sets ONEDNN_MAX_CPU_ISA and OV_CPU_MAX_ISA for this run and "
+                        "says so in every table (ONNX Runtime is not capped)")
     p.add_argument("--json", dest="json_out", default=None)
     p.add_argument("--markdown", dest="markdown_out", default=None)
     p.add_argument("--plot", dest="plot_out", default=None)
@@ -49,6 +55,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.max_isa:
+        # Before any engine loads: oneDNN reads the cap once, at its first kernel choice. OpenVINO's own
+        # kernels read OV_CPU_MAX_ISA (release builds from 2026.x); both are set so the two agree.
+        loaded = [m for m in ("openvino", "torch") if m in sys.modules]
+        if loaded:
+            print(f"error: --max-isa must be set before {', '.join(loaded)} loads; run plop-bench in a fresh process",
+                  file=sys.stderr)
+            return 2
+        os.environ[ISA_CAP_ENV] = os.environ["OV_CPU_MAX_ISA"] = args.max_isa
     from .bench import BenchSettings, format_table, run_bench, write_outputs
 
     try:

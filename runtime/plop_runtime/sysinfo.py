@@ -8,6 +8,17 @@ from importlib import metadata
 
 CPU_FLAGS_OF_INTEREST = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_tile", "amx_int8",
                          "amx_bf16", "amx_fp16")
+# oneDNN's dispatcher cap (the ONEDNN_MAX_CPU_ISA environment variable, read by OpenVINO's and torch's
+# oneDNN at their first kernel choice) -> the flags of CPU_FLAGS_OF_INTEREST a CPU of that ISA has.
+# Under a cap, cpu_info reports only these, so nothing above the cap is assumed for the run.
+ISA_CAPS: dict[str, tuple[str, ...]] = {
+    "AVX512_CORE_AMX": CPU_FLAGS_OF_INTEREST,
+    "AVX512_CORE_BF16": ("avx2", "avx512f", "avx512_vnni", "avx512_bf16"),
+    "AVX512_CORE_VNNI": ("avx2", "avx512f", "avx512_vnni"),
+    "AVX2_VNNI": ("avx2", "avx_vnni"),
+    "AVX2": ("avx2",),
+}
+ISA_CAP_ENV = "ONEDNN_MAX_CPU_ISA"
 
 
 def cpu_info() -> dict:
@@ -24,8 +35,13 @@ def cpu_info() -> dict:
     except OSError:
         pass
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
-    return {"model": model, "machine": platform.machine(), "logical_cpus": os.cpu_count(), "usable_cores": cores,
-            "flags": [f for f in CPU_FLAGS_OF_INTEREST if f in flags]}
+    native = [f for f in CPU_FLAGS_OF_INTEREST if f in flags]
+    cap = os.environ.get(ISA_CAP_ENV, "").strip().upper() or None
+    info = {"model": model, "machine": platform.machine(), "logical_cpus": os.cpu_count(), "usable_cores": cores,
+            "flags": native if cap is None else [f for f in native if f in ISA_CAPS.get(cap, native)]}
+    if cap is not None:
+        info |= {"isa_cap": cap, "native_flags": native}
+    return info
 
 
 def library_versions(names: tuple[str, ...] = ("plop-runtime", "numpy", "onnxruntime", "openvino",

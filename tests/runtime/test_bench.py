@@ -100,3 +100,32 @@ def test_non_default_int8_recipes_are_named_in_the_table():
     assert bench._label({"variant": "no-seg", "precision": "int8", "quantization": q("qint8", False)}) == "no-seg int8 s8-asym"
     assert bench._label({"variant": "full", "precision": "int8", "quantization": q("quint8", True)}) == "full int8 u8-sym"
     assert bench._label({"variant": "full", "precision": "fp32", "quantization": None}) == "full fp32"
+
+
+def test_an_isa_cap_narrows_the_flags_and_is_said_in_every_table(case_result, monkeypatch):
+    from plop_runtime import sysinfo
+
+    native = sysinfo.cpu_info()
+    assert "isa_cap" not in native and bench.isa_cap_note(native) is None
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "avx2")
+    capped = sysinfo.cpu_info()
+    assert capped["isa_cap"] == "AVX2" and capped["native_flags"] == native["flags"]
+    assert set(capped["flags"]) <= {"avx2"}  # nothing above the cap is assumed (torch peers' kernel kinds)
+    assert bench.kernel_kind("torch-pt2e-int8", None, capped["flags"])[0] == "avx2-int8"
+    report = {"machine": {"cpu": capped, "memory_gib": 1.0, "clock_ghz": 2.0, "clock_source": "test"},
+              "settings": {"cores": None, "threads": 1, "warmup": 0.1, "duration": 0.6, "repeats": 3},
+              "results": [case_result], "versions": {}}
+    for text in (bench.format_table(report), bench.format_markdown(report)):
+        assert "ISA capped to AVX2 (ONEDNN_MAX_CPU_ISA" in text and "ONNX Runtime (MLAS)" in text
+
+
+def test_max_isa_refuses_once_an_engine_is_loaded(monkeypatch, capsys):
+    import sys
+    import types
+
+    from plop_runtime import bench_cli
+
+    monkeypatch.setitem(sys.modules, "openvino", types.ModuleType("openvino"))
+    assert bench_cli.main(["b", "--max-isa", "avx512_core_vnni"]) == 2
+    err = capsys.readouterr().err
+    assert "--max-isa must be set before openvino" in err and "run plop-bench in a fresh process" in err
