@@ -4,13 +4,19 @@ The distillation term compares the student's mixture with the teacher's, mode by
 was sliced from the teacher, so mode k of one is mode k of the other), on every agent the batch has
 (the ego of every sample, the neighbours present in ``nbr_mask``):
 
-    L_distill = mean_agents mean_(k, axis, t) |mu_s - mu_t|                     (metres)
-              + mean_agents mean_(k, axis, t) |log sigma_s - log sigma_t|
-              + mean_agents sum_k pi_t (log pi_t - log pi_s)                    (KL(pi_t || pi_s), nats)
+    L_distill = sum_(ego, nbr) mean_agents [ mean_k sum_(axis, t) KL(N(mu_t, sigma_t) || N(mu_s, sigma_s))
+                                             + sum_k pi_t (log pi_t - log pi_s) ]                  (nats)
 
-with mu the mode means sampled at t = dt .. T dt from the polynomial coefficients. Fine-tuning
-minimises ``plop_loss + distill_weight * L_distill``; ``distill_weight = 0`` is plain fine-tuning (no
-teacher is run).
+with mu the mode means sampled at t = dt .. T dt from the polynomial coefficients and
+KL(N_t || N_s) = log(sigma_s / sigma_t) + (sigma_t^2 + (mu_t - mu_s)^2) / (2 sigma_s^2) - 1/2 per step
+and axis; the ego's mean and the neighbours' mean are added, each over its own agents (a frozen
+neighbour path then costs the ego nothing). Summed over the steps like the training NLL, the term has
+the NLL's scale, so at weight 1 the teacher's twelve modes, not only the one nearest the ground
+truth, shape every student mode. (The previous form, L1 distances of the means in metres and of log
+sigma averaged over modes and steps, had about a thousandth of the NLL's gradient: at weight 1 it
+changed nothing, issue-11 note.) Those two L1 distances are still reported, not optimised.
+Fine-tuning minimises ``plop_loss + distill_weight * L_distill``; ``distill_weight = 0`` is plain
+fine-tuning (no teacher is run).
 """
 
 from __future__ import annotations
@@ -39,7 +45,9 @@ def _means(coef: torch.Tensor, config: PLOPConfig) -> torch.Tensor:
 
 def distill_loss(student: dict[str, torch.Tensor], teacher: dict[str, torch.Tensor], nbr_mask: torch.Tensor,
                  config: PLOPConfig) -> dict[str, torch.Tensor]:
-    """The three terms of the module docstring and their sum ``distill``, as scalars.
+    """The terms of the module docstring as scalars: ``distill_gauss`` (the modes' Gaussian KL),
+    ``distill_pi`` and their sum ``distill`` (the objective); ``distill_mean`` (metres) and
+    ``distill_sigma`` (|log ratio|), means over modes, axes and steps, reported only.
 
     student / teacher: model outputs (ego_coef (B, K, 2, D), ego_sigma (B, K, 2, T), ego_pi (B, K) and
     the nbr_* of shape (B, N, ...)); nbr_mask (B, N), 1 where a neighbour is present.
@@ -47,23 +55,22 @@ def distill_loss(student: dict[str, torch.Tensor], teacher: dict[str, torch.Tens
     eps = 1e-12
     weights = {"ego": torch.ones(student["ego_pi"].shape[0], dtype=student["ego_pi"].dtype),
                "nbr": (nbr_mask > 0.5).to(student["nbr_pi"].dtype)}  # (B,), (B, N)
-    sums = {"mean": 0.0, "sigma": 0.0, "pi": 0.0}
-    agents = 0.0
+    parts: dict[str, torch.Tensor] = {}
     for who, w in weights.items():
         t_mu = _means(teacher[f"{who}_coef"].detach(), config)  # (..., K, 2, T)
         s_mu = _means(student[f"{who}_coef"], config)
-        mean = (s_mu - t_mu).abs().mean(dim=(-3, -2, -1))  # (...)
-        sigma = (torch.log(student[f"{who}_sigma"]) - torch.log(teacher[f"{who}_sigma"].detach())).abs().mean(
-            dim=(-3, -2, -1))  # (...)
+        t_sigma, s_sigma = teacher[f"{who}_sigma"].detach(), student[f"{who}_sigma"]  # (..., K, 2, T)
+        log_ratio = torch.log(s_sigma) - torch.log(t_sigma)
+        gauss = log_ratio + (t_sigma ** 2 + (t_mu - s_mu) ** 2) / (2 * s_sigma ** 2) - 0.5  # (..., K, 2, T)
         p_t = teacher[f"{who}_pi"].detach()  # (..., K)
         kl = (p_t * (torch.log(p_t + eps) - torch.log(student[f"{who}_pi"] + eps))).sum(-1)  # (...)
-        sums["mean"] = sums["mean"] + (mean * w).sum()
-        sums["sigma"] = sums["sigma"] + (sigma * w).sum()
-        sums["pi"] = sums["pi"] + (kl * w).sum()
-        agents = agents + w.sum()
-    agents = torch.clamp(torch.as_tensor(agents), min=1.0)
-    parts = {f"distill_{k}": v / agents for k, v in sums.items()}
-    parts["distill"] = parts["distill_mean"] + parts["distill_sigma"] + parts["distill_pi"]
+        terms = {"gauss": gauss.sum(dim=(-2, -1)).mean(-1), "pi": kl,
+                 "mean": (s_mu - t_mu).abs().mean(dim=(-3, -2, -1)).detach(),
+                 "sigma": log_ratio.abs().mean(dim=(-3, -2, -1)).detach()}  # each (...)
+        agents = torch.clamp(w.sum(), min=1.0)
+        for key, value in terms.items():  # the ego's mean plus the neighbours' mean, as plop_loss sums its NLLs
+            parts[f"distill_{key}"] = parts.get(f"distill_{key}", 0.0) + (value * w).sum() / agents
+    parts["distill"] = parts["distill_gauss"] + parts["distill_pi"]
     return parts
 
 

@@ -113,7 +113,7 @@ def test_distillation_loss_by_hand():
     ego_coef_t = torch.tensor([[[[1.0], [0.0]], [[0.0], [2.0]]]])  # (1, K=2, 2, D=1)
     ego_coef_s = ego_coef_t + torch.tensor([[[[1.0], [0.0]], [[0.0], [0.0]]]])  # mode 0 x: +1 m/s
     sigma_t = torch.ones(1, 2, 2, 2)
-    sigma_s = sigma_t * math.e  # |log ratio| = 1 everywhere
+    sigma_s = sigma_t * math.e  # log ratio = 1 everywhere
     pi_t, pi_s = torch.tensor([[0.5, 0.5]]), torch.tensor([[0.25, 0.75]])
     teacher = {"ego_coef": ego_coef_t, "ego_sigma": sigma_t, "ego_pi": pi_t,
                "nbr_coef": torch.zeros(1, 2, 2, 2, 1), "nbr_sigma": torch.ones(1, 2, 2, 2, 2),
@@ -123,10 +123,20 @@ def test_distillation_loss_by_hand():
                "nbr_pi": torch.full((1, 2, 2), 0.5)}
     student["nbr_coef"][0, 1] = 100.0  # the absent neighbour: ignored
     parts = distill_loss(student, teacher, torch.tensor([[1.0, 0.0]]), cfg)
-    # Ego mean error: mode 0 x off by 0.5 and 1.0 m, 3 other (mode, axis) rows exact: 1.5 / 8 values.
-    # Two agents (ego, neighbour 0), the neighbour exact: mean over agents halves each term.
-    torch.testing.assert_close(parts["distill_mean"], torch.tensor(1.5 / 8 / 2))
-    torch.testing.assert_close(parts["distill_sigma"], torch.tensor((1.0 + 0.0) / 2))
+    # Gaussian KL per (mode, axis, step): log(e / 1) + (1 + d^2) / (2 e^2) - 1/2, d the mean error;
+    # the ego's d is 0.5 and 1.0 m for mode 0 x, 0 for the 6 other values. Summed over (axis, step),
+    # averaged over the 2 modes. Ego and neighbours are averaged apart and added; neighbour 0 is exact.
+    per = lambda d: 1.0 + (1.0 + d * d) / (2 * math.e ** 2) - 0.5  # noqa: E731
+    ego_gauss = (per(0.5) + per(1.0) + 6 * per(0.0)) / 2
+    torch.testing.assert_close(parts["distill_gauss"], torch.tensor(ego_gauss))
     kl = 0.5 * math.log(0.5 / 0.25) + 0.5 * math.log(0.5 / 0.75)
-    torch.testing.assert_close(parts["distill_pi"], torch.tensor(kl / 2), rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(parts["distill"], parts["distill_mean"] + parts["distill_sigma"] + parts["distill_pi"])
+    torch.testing.assert_close(parts["distill_pi"], torch.tensor(kl), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(parts["distill"], parts["distill_gauss"] + parts["distill_pi"])
+    # Reported, not optimised: mean |mu_s - mu_t| (1.5 m over 8 values) and |log ratio| (1).
+    torch.testing.assert_close(parts["distill_mean"], torch.tensor(1.5 / 8))
+    torch.testing.assert_close(parts["distill_sigma"], torch.tensor(1.0))
+    assert not parts["distill_mean"].requires_grad
+    # A student equal to its teacher has nothing to learn: every term is zero.
+    same = distill_loss(teacher, teacher, torch.tensor([[1.0, 0.0]]), cfg)
+    for value in same.values():
+        torch.testing.assert_close(value, torch.tensor(0.0), atol=1e-6, rtol=0)
