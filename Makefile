@@ -15,7 +15,7 @@ TORCH_VARIANT ?= cpu
 TORCH_INDEX ?= https://download.pytorch.org/whl/$(TORCH_VARIANT)
 TORCH_REQ := torch==$(TORCH_VERSION)$(if $(TORCH_VARIANT),+$(TORCH_VARIANT))
 
-.PHONY: setup all test test-slow soak bench edge clean
+.PHONY: setup all test test-slow soak bench edge edge-table clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -59,6 +59,12 @@ bench: setup
 # WORK/edge/edge.pt and its test-split report beside constant velocity.
 edge: setup
 	BIN=$(BIN) scripts/edge.sh $(WORK)
+
+# The issue-11 table (after `make edge`): prune at 25/50/75 % (distilled and plain), score on the test
+# split, export INT8 bundles, plop-bench natively and with oneDNN capped to AVX-512 VNNI / AVX2
+# (a CPU without AMX): benchmarks/EDGE.md and benchmarks/edge.png. About 45 minutes on 2 cores.
+edge-table: setup
+	BIN=$(BIN) benchmarks/run_edge.sh $(WORK)
 
 clean:
 	rm -rf $(VENV) $(WORK)

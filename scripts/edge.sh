@@ -7,20 +7,26 @@
 #
 # The 224 x 400 samples live in WORK_DIR/paper/data, the view of WORK_DIR/data's drive logs
 # (symlinked) that benchmarks/run_paper.sh builds too: the main job's dataset folder is only read.
-# EPOCHS x 93 steps (1479 training samples, batch 16) is the schedule; MAX_STEPS bounds the run.
+# EPOCHS x 232 steps (3712 training samples of the 160-scene main job, batch 16) is the schedule;
+# MAX_STEPS bounds the run. PRECISION (plop-train --precision, default auto): on a CPU with AMX or
+# AVX-512 BF16 the encoders train under bf16 autocast, 1.0 s a step on 2 AMX cores against 2.6 s in
+# fp32 (equal-step validation no worse, issue-11 note), so 6 epochs fit in 30 minutes; without BF16
+# the default is 3 epochs in fp32 (the same 30 minutes on a CPU as fast as this one).
 set -euo pipefail
 WORK=${1:-work}
 BIN=${BIN:-.venv/bin}
 PDATA=$WORK/paper/data
 OUT=$WORK/edge
-EPOCHS=${EPOCHS:-6}
+PRECISION=${PRECISION:-auto}
+RESOLVED=$("$BIN/python" -c "from plop_deploy.train import resolve_precision; print(resolve_precision('$PRECISION'))")
+EPOCHS=${EPOCHS:-$([ "$RESOLVED" = bf16 ] && echo 6 || echo 3)}
 LR=${LR:-2e-3}
 mkdir -p "$OUT"
 BIN=$BIN "$(dirname "$0")/paper_data.sh" "$WORK" edge
 
-echo "=== train the edge preset ($EPOCHS epochs, lr $LR)"
+echo "=== train the edge preset ($EPOCHS epochs, lr $LR, $RESOLVED)"
 start=$(date +%s)
-"$BIN/plop-train" --data "$PDATA" --config edge --epochs "$EPOCHS" --lr "$LR" --out "$OUT/edge.pt" \
+"$BIN/plop-train" --data "$PDATA" --config edge --epochs "$EPOCHS" --lr "$LR" --precision "$RESOLVED" --out "$OUT/edge.pt" \
     ${MAX_STEPS:+--max-steps "$MAX_STEPS"} --no-progress
 echo "trained in $(( $(date +%s) - start )) s"
 

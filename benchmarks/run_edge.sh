@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# The issue-11 speed/accuracy table: the trained edge model (`make edge`), channel-pruned at 25 / 50 /
+# 75 % with distilled and plain fine-tuning, each scored on the test split, exported as INT8 bundles
+# and measured end to end on 2 pinned cores with ONNX Runtime and OpenVINO: natively, and with
+# oneDNN capped to AVX-512 VNNI and to AVX2 (`plop-bench --max-isa`), the kernels a CPU without AMX
+# runs. Writes benchmarks/EDGE.md and benchmarks/edge.png; everything it builds goes under WORK/edge.
+#
+#   benchmarks/run_edge.sh [WORK_DIR]      (after `make edge`; `make edge-table`)
+#
+# STEPS fine-tuning steps of batch 16 per pruned model (default 200), PRECISION as plop-train's;
+# SKIP_BENCH=1 stops before the timed runs (build on any cores, time later on 2 quiet ones). The VGG16
+# paper no-seg INT8 bundle of `make bench` (WORK/paper/bundles/no-seg-int8) and the random-weight
+# backbone bundles of `benchmarks/backbones.py --phase export --out WORK/backbones` join the speed
+# runs when they exist (speed does not depend on the weights).
+set -euo pipefail
+WORK=${1:-work}
+BIN=${BIN:-.venv/bin}
+PDATA=$WORK/paper/data
+EDGE=$WORK/edge
+STEPS=${STEPS:-200}
+PRECISION=${PRECISION:-auto}
+DURATION=${DURATION:-4}
+WARMUP=${WARMUP:-2}
+REPEATS=${REPEATS:-3}
+CALIB_SAMPLES=${CALIB_SAMPLES:-32}
+[ -f "$EDGE/edge.pt" ] || { echo "no $EDGE/edge.pt: run make edge first" >&2; exit 2; }
+mkdir -p "$EDGE/bundles"
+
+evaluate() {  # name checkpoint
+    [ -f "$EDGE/eval-$1.json" ] || "$BIN/plop-eval" --data "$PDATA" --checkpoint "$2" --split test \
+        --json "$EDGE/eval-$1.json" --no-progress > /dev/null
+}
+evaluate edge "$EDGE/edge.pt"
+
+for spec in 50:none 25:distill 50:distill 50:plain 75:distill 75:plain; do
+    ratio=${spec%%:*} mode=${spec##*:} name=edge-p${spec%%:*}-${spec##*:}
+    flags=(--steps "$STEPS" --batch-size 16 --precision "$PRECISION")
+    case $mode in none) flags=(--steps 0) ;; plain) flags+=(--no-distill) ;; esac
+    echo "=== plop-compress $name"
+    [ -f "$EDGE/$name.pt" ] || "$BIN/plop-compress" "$EDGE/edge.pt" --data "$PDATA" --ratio "0.$ratio" \
+        --out "$EDGE/$name.pt" --json "$EDGE/compress-$name.json" --eval-samples 128 --no-progress "${flags[@]}" > /dev/null
+    evaluate "$name" "$EDGE/$name.pt"
+done
+
+export_one() {  # bundle-name checkpoint variant-flag [extra flags]
+    local name=$1 ckpt=$2
+    shift 2
+    echo "=== export $name"
+    [ -f "$EDGE/bundles/$name/plop.json" ] || "$BIN/plop-export" "$ckpt" --out "$EDGE/bundles/$name" --int8 \
+        --calib "$PDATA" --calib-samples "$CALIB_SAMPLES" --quiet "$@"
+}
+export_one edge-noseg-int8 "$EDGE/edge.pt" --no-seg --eval-data "$PDATA"
+export_one edge-egoonly-int8 "$EDGE/edge.pt" --ego-only
+export_one edge-full-int8 "$EDGE/edge.pt"
+for ratio in 25 50 75; do export_one "edge-p$ratio-noseg-int8" "$EDGE/edge-p$ratio-distill.pt" --no-seg; done
+
+[ "${SKIP_BENCH:-0}" = "1" ] && { echo "checkpoints, reports and bundles ready in $EDGE (SKIP_BENCH=1)"; exit 0; }
+bundles=("$EDGE"/bundles/edge-{noseg,egoonly,full,p25-noseg,p50-noseg,p75-noseg}-int8)
+for name in vgg16 resnet18 resnet18-w0.5 mobilenetv2 mobilenetv2-lite; do  # random weights, speed only
+    [ -f "$WORK/backbones/$name/plop.json" ] && bundles+=("$WORK/backbones/$name")
+done
+[ -f "$WORK/paper/bundles/no-seg-int8/plop.json" ] && bundles+=("$WORK/paper/bundles/no-seg-int8")
+bench() {  # json-name engines [plop-bench flags]
+    local out=$1 engines=$2
+    shift 2
+    echo "=== plop-bench $out (load before: $(cut -d' ' -f1-3 /proc/loadavg))"
+    "$BIN/plop-bench" "${bundles[@]}" --fps --engine "$engines" --threads 2 --cores 0,1 --data "$PDATA" \
+        --duration "$DURATION" --warmup "$WARMUP" --repeats "$REPEATS" --json "$EDGE/$out.json" --no-progress "$@"
+}
+bench bench-native onnxruntime,openvino
+bench bench-avx512vnni openvino --max-isa AVX512_CORE_VNNI
+bench bench-avx2 openvino --max-isa AVX2
+echo "=== load after: $(cut -d' ' -f1-3 /proc/loadavg)"
+"$BIN/python" benchmarks/edge_table.py --work "$WORK" --out benchmarks/EDGE.md \
+    --command "benchmarks/run_edge.sh $WORK (STEPS=$STEPS)"
