@@ -35,7 +35,7 @@ mkdir -p "$PAPER/bundles"
 BIN=$BIN "$(dirname "$0")/../scripts/paper_data.sh" "$WORK" paper
 
 echo "=== paper-preset checkpoint (a few steps; timing only)"
-[ -f "$PAPER/paper.pt" ] || "$BIN/plop-train" --data "$PDATA" --config paper --epochs 1 --max-steps 4 --batch-size 4 \
+[ -f "$PAPER/paper.pt" ] || "$BIN/plop-train" --data "$PDATA" --config paper --epochs 1 --max-steps 4 --batch-size 4 --no-refit \
     --out "$PAPER/paper.pt"
 
 export_one() {  # name: variant-precision[-s8asym]
