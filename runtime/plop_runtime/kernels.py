@@ -34,8 +34,10 @@ ORT_FLOAT = ("Conv", "FusedConv", "NhwcFusedConv", "ConvTranspose", "Gemm", "Fus
 INTEGER_PRECISIONS = ("u8", "i8", "u4", "i4")
 
 
-def _summary(layers: list[dict[str, Any]], precision: str, engine: str) -> dict[str, Any]:
-    """Counts over heavy layers; ``float_fallback`` lists the float ones of an INT8 bundle."""
+def _summary(layers: list[dict[str, Any]], precision: str, engine: str, intended_float_convs: int = 0) -> dict[str, Any]:
+    """Counts over heavy layers; ``float_fallback`` lists the float convolutions of an INT8 bundle. The
+    warning fires when more convolutions run float kernels than the recipe keeps float on purpose
+    (``intended_float_convs``, e.g. the segmentation classifier among the float output layers)."""
     heavy = [l for l in layers if l["heavy"]]
     integer = [l for l in heavy if l["integer"]]
     floats = [l for l in heavy if not l["integer"]]
@@ -48,12 +50,13 @@ def _summary(layers: list[dict[str, Any]], precision: str, engine: str) -> dict[
         "primitives": dict(Counter(l["primitive"] for l in heavy).most_common()),
         "conv_primitives": dict(Counter(l["primitive"] for l in convs).most_common()),
         "float_fallback": [],
+        "intended_float_convs": intended_float_convs,
         "warning": None,
     }
     if precision == "int8" and convs:
         fallback = [l for l in convs if not l["integer"]]
         report["float_fallback"] = [f"{l['name']} ({l['primitive']})" for l in fallback][:20]
-        if fallback:
+        if len(fallback) > intended_float_convs:
             report["warning"] = (f"{engine}: {len(fallback)} of {len(convs)} convolutions of this INT8 bundle run float "
                                  f"kernels ({Counter(l['primitive'] for l in fallback).most_common(1)[0][0]}); "
                                  "the INT8 speed-up is lost there (see the recipe's intended kernels)")
@@ -176,6 +179,13 @@ def expected_precision(bundle) -> str:
     return "fp32" if intended.startswith("float") else "int8"
 
 
+def intended_float_convs(bundle) -> int:
+    """Convolutions the bundle's INT8 recipe left in float on purpose: the excluded nodes (manifest
+    ``quantization.nodes_excluded``, names as the exporter wrote them) whose op is a Conv."""
+    q = (getattr(bundle, "manifest", None) or {}).get("quantization") or {}
+    return sum(1 for name in q.get("nodes_excluded") or () if str(name).rsplit("/", 1)[-1].split("_")[0] == "Conv")
+
+
 def kernel_report(runner, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any] | None:
     """What ``runner`` (active) ran for its bundle; None for engines that do not expose it.
 
@@ -186,12 +196,13 @@ def kernel_report(runner, feeds: Mapping[str, np.ndarray] | None = None) -> dict
     if runner.name == "openvino":
         if getattr(runner, "compiled", None) is None:
             raise EngineError("kernel_report needs an active openvino runner (call activate() first)")
-        report = openvino_report(runner.compiled, precision)
+        report = _summary(openvino_layers(runner.compiled), precision, "openvino", intended_float_convs(runner.bundle))
         report["precision_hint"] = getattr(runner, "precision_hint", None)
         return report
     if runner.name == "onnxruntime":
         if feeds is None:
             raise EngineError("kernel_report for onnxruntime profiles a few inferences: pass feeds")
-        return ort_report(runner.bundle.model_bytes, feeds, precision, threads=runner.threads,
-                          external_data=runner.bundle.external_data or None)
+        layers = ort_layers(runner.bundle.model_bytes, feeds, threads=runner.threads,
+                            external_data=runner.bundle.external_data or None)
+        return _summary(layers, precision, "onnxruntime", intended_float_convs(runner.bundle))
     return None

@@ -31,6 +31,23 @@ def test_float_convolutions_of_an_int8_bundle_are_a_warned_fallback():
     assert _summary(layers, "fp32", "openvino")["warning"] is None  # an FP32 bundle has nothing to fall back from
     assert main_primitive(report) in ("brgconv_avx512_f32", "brgconv_avx512_amx_I8")
     assert main_primitive(None) == "-"
+    # A convolution the recipe keeps float on purpose (the segmentation classifier) is listed, not warned;
+    # one float convolution beyond those is.
+    intended = _summary(layers, "int8", "openvino", intended_float_convs=1)
+    assert intended["float_fallback"] == ["c1 (brgconv_avx512_f32)"] and intended["warning"] is None
+    two = layers + [_layer("c3", "Convolution", "brgconv_avx512_1x1_f32", False)]
+    assert "2 of 3 convolutions" in _summary(two, "int8", "openvino", intended_float_convs=1)["warning"]
+
+
+def test_intended_float_convolutions_come_from_the_recipe_exclusions():
+    from types import SimpleNamespace
+
+    from plop_runtime.kernels import intended_float_convs
+
+    bundle = SimpleNamespace(manifest={"quantization": {"nodes_excluded": [
+        "/classify/Conv", "/lstm/LSTM", "/out/Gemm", "/Concat_10", "/head/Conv_3"]}})
+    assert intended_float_convs(bundle) == 2
+    assert intended_float_convs(SimpleNamespace(manifest={})) == 0
 
 
 @pytest.mark.parametrize("precision,primitive,integer", [
