@@ -71,16 +71,37 @@ def accuracy(report: dict) -> dict[str, float]:
 
 def accuracy_rows(edge: Path) -> list[dict]:
     rows = []
+    source_params = None
     for name, label, how in MODELS:
         report = _load(edge / f"eval-{name}.json")
         if report is None:
             continue
         record = _load(edge / f"compress-{name}.json") or {}
         prune, ft = record.get("prune", {}), record.get("fine_tune", {})
+        source_params = source_params or prune.get("params_before")
         rows.append({"name": name, "label": label, "how": how, **accuracy(report),
                      "params": prune.get("params_after"), "steps": ft.get("steps"), "ft_s": ft.get("seconds"),
                      "frozen": ft.get("frozen")})
+    for row in rows:
+        if row["name"] == "edge":
+            row["params"] = source_params
     return rows
+
+
+def refresh_warning(result: dict) -> dict:
+    """The kernel warning of a plop-bench result under the current rule (plop_runtime.kernels): float
+    convolutions beyond those the bundle's recipe keeps float on purpose. Reports written before that
+    rule warned on every float convolution; the kernels that ran are the same either way."""
+    from plop_runtime.kernels import intended_float_convs
+
+    kernels = result.get("kernels")
+    if not isinstance(kernels, dict) or "intended_float_convs" in kernels:
+        return result
+    manifest = _load(Path(result["bundle"]) / "plop.json") or {}
+    intended = intended_float_convs(type("B", (), {"manifest": manifest})())
+    fallback = kernels.get("float_fallback") or []
+    warning = kernels.get("warning") if len(fallback) > intended else None
+    return {**result, "kernels": {**kernels, "intended_float_convs": intended, "warning": warning}}
 
 
 def speed_rows(work: Path) -> tuple[list[dict], dict[str, dict]]:
@@ -92,6 +113,7 @@ def speed_rows(work: Path) -> tuple[list[dict], dict[str, dict]]:
             report = runs.get(run)
             for r in (report or {}).get("results", []):
                 if Path(r["bundle"]).name == folder and r["engine"] == engine and "end_to_end" in r:
+                    r = refresh_warning(r)
                     row["cells"][column] = r
                     row.setdefault("macs", r.get("macs"))
                     row.setdefault("variant", r.get("variant"))
@@ -160,6 +182,27 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
                          f"{r['ego_confADE']:.3f} ({r['ego_confADE'] / r['ego_cv']:.2f}x) | {r['ego_MR1']:.3f} | "
                          f"{r['nbr_minADE']:.3f} | {r['nbr_confADE']:.3f} | {d('ego_minADE')} | {d('ego_confADE')} | "
                          f"{ft} | {r['how']} |")
+        lines.append("")
+        ablation = _load(edge / "no_image.json")
+        if ablation:
+            with_img, without = ablation["image"], ablation["zero_image"]
+            lines.append(f"| edge, camera image zeroed | - | {without['ego']['minADE_12']:.3f} | "
+                         f"{without['ego']['confADE']:.3f} | {without['ego']['MR_1']:.3f} | "
+                         f"{without['nbr']['minADE_12']:.3f} | - | "
+                         f"{100 * (without['ego']['minADE_12'] / with_img['ego']['minADE_12'] - 1):+.1f} % | "
+                         f"{100 * (without['ego']['confADE'] / with_img['ego']['confADE'] - 1):+.1f} % | - | "
+                         "`benchmarks/image_ablation.py` |")
+            change = max(abs(without["ego"][k] / with_img["ego"][k] - 1) for k in ("minADE_12", "confADE"))
+            if change < 0.01:
+                lines += ["", f"**The edge model's trajectories do not use the camera** on this data: with every "
+                          f"image zeroed its ego test metrics move by at most {100 * change:.1f} % (row above). The "
+                          "trajectories come from the BEV, the tracks and the command; pruning the image path "
+                          "therefore cannot cost trajectory accuracy here, and these pruning rows measure the "
+                          "fine-tuning's drift, not the image encoder's worth. Real camera data (nuScenes) is "
+                          "needed for that."]
+            else:
+                lines += ["", f"Zeroing the camera image moves the ego test metrics by up to {100 * change:.1f} %: "
+                          "the trajectories use the image."]
         lines.append("")
         frozen = next((r["frozen"] for r in acc if r.get("frozen")), None)
         if frozen:

@@ -31,6 +31,9 @@ evaluate() {  # name checkpoint
         --json "$EDGE/eval-$1.json" --no-progress > /dev/null
 }
 evaluate edge "$EDGE/edge.pt"
+echo "=== does the edge model use the camera? (test split, images zeroed)"
+[ -f "$EDGE/no_image.json" ] || "$BIN/python" benchmarks/image_ablation.py "$EDGE/edge.pt" --data "$PDATA" \
+    --json "$EDGE/no_image.json"
 
 for spec in 50:none 25:distill 50:distill 50:plain 75:distill 75:plain; do
     ratio=${spec%%:*} mode=${spec##*:} name=edge-p${spec%%:*}-${spec##*:}
