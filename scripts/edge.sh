@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The edge preset (issue 11): the paper's 224 x 400 camera, BEV, tracks and heads on a light image
-# encoder, trained on the main job's data on 2 CPU cores in at most 30 minutes, then scored on the
+# encoder, trained on the main job's data on 2 CPU cores (target: 30 minutes), then scored on the
 # test split beside constant velocity.
 #
 #   scripts/edge.sh [WORK_DIR]      (after `make all`, which makes WORK_DIR/data; or `make edge`)
@@ -10,8 +10,9 @@
 # EPOCHS x 232 steps (3712 training samples of the 160-scene main job, batch 16) is the schedule;
 # MAX_STEPS bounds the run. PRECISION (plop-train --precision, default auto): on a CPU with AMX or
 # AVX-512 BF16 the encoders train under bf16 autocast, 1.0 s a step on 2 AMX cores against 2.6 s in
-# fp32 (equal-step validation no worse, issue-11 note), so 6 epochs fit in 30 minutes; without BF16
-# the default is 3 epochs in fp32 (the same 30 minutes on a CPU as fast as this one).
+# fp32 (equal-step validation no worse, issue-11 note): 6 epochs took 35.0 minutes there (epochs of
+# 5.1-6.0 minutes; EPOCHS=5 would fit 30, not measured). Without BF16 the default is 3 epochs in fp32
+# (about the same time on a CPU as fast as this one).
 set -euo pipefail
 WORK=${1:-work}
 BIN=${BIN:-.venv/bin}
