@@ -90,8 +90,8 @@ def compress(checkpoint: str | Path, out: str | Path, *, data: str | Path, ratio
         from .loss import LossConfig
 
         frozen = set(run["frozen"])  # a frozen head keeps the source's weights
-        heads = ((*(f"ego/{c}" for c in student.config.commands),) if "ego_heads" not in frozen else ()) + \
-            (("nbr",) if "nbr_head" not in frozen else ())
+        heads = tuple(f"ego/{c}" for c in student.config.commands if "ego_heads" not in frozen)
+        heads += ("nbr",) if "nbr_head" not in frozen else ()
         refit_mode_weights(student, refit_set, student.config, temperature=LossConfig().mode_temperature,
                            progress=progress, heads=heads)
         run["refit_weights"] = "val"

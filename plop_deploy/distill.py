@@ -91,7 +91,6 @@ class FineTuneConfig:
 
     def __post_init__(self) -> None:
         from .channel_prune import PruneChannelsError
-
         from .train import PRECISIONS
 
         if self.steps < 0 or self.batch_size < 1 or not self.lr > 0 or self.distill_weight < 0:
