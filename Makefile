@@ -55,7 +55,7 @@ bench: setup
 	$(BIN)/python -c 'import torchao' 2>/dev/null || $(BIN)/pip install "$(TORCHAO_REQ)"
 	BIN=$(BIN) benchmarks/run_paper.sh $(WORK)
 
-# The edge preset (issue 11) at 224 x 400 on 2 cores, 35 minutes on 2 AMX cores (after `make all`):
+# The edge preset (issue 11) at 224 x 400 on 2 cores, 30.6 minutes on 2 AMX cores (after `make all`):
 # WORK/edge/edge.pt and its test-split report beside constant velocity.
 edge: setup
 	BIN=$(BIN) scripts/edge.sh $(WORK)
