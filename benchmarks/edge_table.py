@@ -97,8 +97,7 @@ def refresh_warning(result: dict) -> dict:
     kernels = result.get("kernels")
     if not isinstance(kernels, dict) or "intended_float_convs" in kernels:
         return result
-    manifest = _load(Path(result["bundle"]) / "plop.json") or {}
-    intended = intended_float_convs(type("B", (), {"manifest": manifest})())
+    intended = intended_float_convs(_load(Path(result["bundle"]) / "plop.json"))
     fallback = kernels.get("float_fallback") or []
     warning = kernels.get("warning") if len(fallback) > intended else None
     return {**result, "kernels": {**kernels, "intended_float_convs": intended, "warning": warning}}

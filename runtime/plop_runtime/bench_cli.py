@@ -8,7 +8,7 @@ import sys
 
 from .bench import TORCH_ENGINES
 from .errors import PlopError
-from .sysinfo import ISA_CAP_ENV, ISA_CAPS
+from .sysinfo import ISA_CAP_ENV, ISA_CAPS, OV_ISA_CAP_ENV
 
 
 def _cores(text: str) -> tuple[int, ...]:
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --max-isa must be set before {', '.join(loaded)} loads; run plop-bench in a fresh process",
                   file=sys.stderr)
             return 2
-        os.environ[ISA_CAP_ENV] = os.environ["OV_CPU_MAX_ISA"] = args.max_isa
+        os.environ[ISA_CAP_ENV] = os.environ[OV_ISA_CAP_ENV] = args.max_isa
     from .bench import BenchSettings, format_table, run_bench, write_outputs
 
     try:

@@ -106,8 +106,8 @@ def openvino_layers(compiled) -> list[dict[str, Any]]:
     return layers
 
 
-def openvino_report(compiled, precision: str) -> dict[str, Any]:
-    return _summary(openvino_layers(compiled), precision, "openvino")
+def openvino_report(compiled, precision: str, intended_float_convs: int = 0) -> dict[str, Any]:
+    return _summary(openvino_layers(compiled), precision, "openvino", intended_float_convs)
 
 
 def ort_layers(model_bytes: bytes, feeds: Mapping[str, np.ndarray], threads: int = 2, runs: int = 3,
@@ -160,8 +160,10 @@ def ort_layers(model_bytes: bytes, feeds: Mapping[str, np.ndarray], threads: int
 
 
 def ort_report(model_bytes: bytes, feeds: Mapping[str, np.ndarray], precision: str, threads: int = 2,
-               runs: int = 3, external_data: Mapping[str, bytes] | None = None) -> dict[str, Any]:
-    return _summary(ort_layers(model_bytes, feeds, threads, runs, external_data), precision, "onnxruntime")
+               runs: int = 3, external_data: Mapping[str, bytes] | None = None,
+               intended_float_convs: int = 0) -> dict[str, Any]:
+    return _summary(ort_layers(model_bytes, feeds, threads, runs, external_data), precision, "onnxruntime",
+                    intended_float_convs)
 
 
 def expected_precision(bundle) -> str:
@@ -179,10 +181,10 @@ def expected_precision(bundle) -> str:
     return "fp32" if intended.startswith("float") else "int8"
 
 
-def intended_float_convs(bundle) -> int:
-    """Convolutions the bundle's INT8 recipe left in float on purpose: the excluded nodes (manifest
-    ``quantization.nodes_excluded``, names as the exporter wrote them) whose op is a Conv."""
-    q = (getattr(bundle, "manifest", None) or {}).get("quantization") or {}
+def intended_float_convs(manifest: Mapping[str, Any] | None) -> int:
+    """Convolutions a bundle's INT8 recipe left in float on purpose: the excluded nodes of its manifest
+    (``quantization.nodes_excluded``, names as the exporter wrote them) whose op is a Conv."""
+    q = (manifest or {}).get("quantization") or {}
     return sum(1 for name in q.get("nodes_excluded") or () if str(name).rsplit("/", 1)[-1].split("_")[0] == "Conv")
 
 
@@ -193,16 +195,16 @@ def kernel_report(runner, feeds: Mapping[str, np.ndarray] | None = None) -> dict
     separate session on ``feeds`` (needed). Other engines (TensorRT, the torch peers): None.
     """
     precision = expected_precision(runner.bundle)
+    intended = intended_float_convs(getattr(runner.bundle, "manifest", None))
     if runner.name == "openvino":
         if getattr(runner, "compiled", None) is None:
             raise EngineError("kernel_report needs an active openvino runner (call activate() first)")
-        report = _summary(openvino_layers(runner.compiled), precision, "openvino", intended_float_convs(runner.bundle))
+        report = openvino_report(runner.compiled, precision, intended)
         report["precision_hint"] = getattr(runner, "precision_hint", None)
         return report
     if runner.name == "onnxruntime":
         if feeds is None:
             raise EngineError("kernel_report for onnxruntime profiles a few inferences: pass feeds")
-        layers = ort_layers(runner.bundle.model_bytes, feeds, threads=runner.threads,
-                            external_data=runner.bundle.external_data or None)
-        return _summary(layers, precision, "onnxruntime", intended_float_convs(runner.bundle))
+        return ort_report(runner.bundle.model_bytes, feeds, precision, threads=runner.threads,
+                          external_data=runner.bundle.external_data or None, intended_float_convs=intended)
     return None

@@ -19,6 +19,7 @@ ISA_CAPS: dict[str, tuple[str, ...]] = {
     "AVX2": ("avx2",),
 }
 ISA_CAP_ENV = "ONEDNN_MAX_CPU_ISA"
+OV_ISA_CAP_ENV = "OV_CPU_MAX_ISA"  # OpenVINO's own kernels (release builds from 2026.x); set to the same value
 
 
 def cpu_info() -> dict:

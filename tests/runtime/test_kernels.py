@@ -40,14 +40,12 @@ def test_float_convolutions_of_an_int8_bundle_are_a_warned_fallback():
 
 
 def test_intended_float_convolutions_come_from_the_recipe_exclusions():
-    from types import SimpleNamespace
-
     from plop_runtime.kernels import intended_float_convs
 
-    bundle = SimpleNamespace(manifest={"quantization": {"nodes_excluded": [
-        "/classify/Conv", "/lstm/LSTM", "/out/Gemm", "/Concat_10", "/head/Conv_3"]}})
-    assert intended_float_convs(bundle) == 2
-    assert intended_float_convs(SimpleNamespace(manifest={})) == 0
+    manifest = {"quantization": {"nodes_excluded": [
+        "/classify/Conv", "/lstm/LSTM", "/out/Gemm", "/Concat_10", "/head/Conv_3"]}}
+    assert intended_float_convs(manifest) == 2
+    assert intended_float_convs({}) == 0 and intended_float_convs(None) == 0
 
 
 @pytest.mark.parametrize("precision,primitive,integer", [
