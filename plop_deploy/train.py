@@ -34,6 +34,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import ConfigMismatchError, DataError, PlopError
+from plop_runtime.sysinfo import read_cpuinfo
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data.augment import AUGMENTATIONS, Mirrored
@@ -77,12 +78,7 @@ _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 def cpu_has_native_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool:
     """Whether the CPU advertises AMX-BF16 or AVX-512 BF16 (False where /proc/cpuinfo cannot be read)."""
-    try:
-        text = Path(cpuinfo).read_text()
-    except OSError:
-        return False
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    return any(flag in flags for flag in _BF16_FLAGS)
+    return any(flag in read_cpuinfo(str(cpuinfo))[1] for flag in _BF16_FLAGS)
 
 
 def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:

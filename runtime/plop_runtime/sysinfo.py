@@ -22,19 +22,28 @@ ISA_CAP_ENV = "ONEDNN_MAX_CPU_ISA"
 OV_ISA_CAP_ENV = "OV_CPU_MAX_ISA"  # OpenVINO's own kernels (release builds from 2026.x); set to the same value
 
 
-def cpu_info() -> dict:
-    """CPU model, the SIMD/AMX flags that matter for INT8/BF16 inference, and the usable cores."""
-    model, flags = platform.processor() or "unknown", set()
+def read_cpuinfo(path: str = "/proc/cpuinfo") -> tuple[str | None, set[str]]:
+    """The first CPU's model name (None if not given) and flags from ``path``; (None, set()) where it
+    cannot be read."""
+    model = None
     try:
-        with open("/proc/cpuinfo") as f:
+        with open(path) as f:
             for line in f:
-                if line.startswith("model name") and model in ("unknown", "", "x86_64"):
+                if line.startswith("model name") and model is None:
                     model = line.split(":", 1)[1].strip()
                 elif line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    break
+                    return model, set(line.split(":", 1)[1].split())
     except OSError:
         pass
+    return model, set()
+
+
+def cpu_info() -> dict:
+    """CPU model, the SIMD/AMX flags that matter for INT8/BF16 inference, and the usable cores."""
+    model = platform.processor() or "unknown"
+    listed, flags = read_cpuinfo()
+    if listed and model in ("unknown", "", "x86_64"):
+        model = listed
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
     native = [f for f in CPU_FLAGS_OF_INTEREST if f in flags]
     cap = os.environ.get(ISA_CAP_ENV, "").strip().upper() or None
