@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
+from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from plop_runtime.config import PLOPConfig
@@ -84,11 +86,11 @@ def _collect(model: PLOP, dataset: Dataset, config: PLOPConfig, batch_size: int,
 
 def refit_mode_weights(model: PLOP, dataset: Dataset, config: PLOPConfig, *, temperature: float = 0.0,
                        steps: int = REFIT_STEPS, batch_size: int = 32, progress: bool = False,
-                       heads: tuple[str, ...] | None = None) -> list[HeadFit]:
+                       frozen: Sequence[nn.Module] = ()) -> list[HeadFit]:
     """Refit, in place, the logit rows of every head of ``model`` on ``dataset``; returns one HeadFit per head.
 
-    A head without agents in ``dataset`` (a command the split never gives) keeps its rows. ``heads``:
-    refit only these ("ego/<command>", "nbr"); the others keep their rows and get no HeadFit.
+    A head without agents in ``dataset`` (a command the split never gives) keeps its rows. A head
+    inside one of the ``frozen`` modules keeps its rows and gets no HeadFit.
     """
     if len(dataset) == 0:
         raise DataError("refit_mode_weights: the split is empty; nothing to fit the mixture weights on")
@@ -103,8 +105,9 @@ def refit_mode_weights(model: PLOP, dataset: Dataset, config: PLOPConfig, *, tem
         model.emit_log_pi = emitted
     names = [f"ego/{c}" for c in config.commands] + ["nbr"]
     fits = []
+    kept = {id(m) for module in frozen for m in module.modules()}
     for i, head in enumerate(model.mixture_heads()):
-        if heads is not None and names[i] not in heads:
+        if id(head) in kept:
             continue
         feats, targets = data[i]
         if not feats:

@@ -89,11 +89,8 @@ def compress(checkpoint: str | Path, out: str | Path, *, data: str | Path, ratio
         from .calibrate import refit_mode_weights
         from .loss import LossConfig
 
-        frozen = set(run["frozen"])  # a frozen head keeps the source's weights
-        heads = tuple(f"ego/{c}" for c in student.config.commands if "ego_heads" not in frozen)
-        heads += ("nbr",) if "nbr_head" not in frozen else ()
         refit_mode_weights(student, refit_set, student.config, temperature=LossConfig().mode_temperature,
-                           progress=progress, heads=heads)
+                           progress=progress, frozen=[getattr(student, name) for name in run["frozen"]])
         run["refit_weights"] = "val"
     if len(val_set):
         accuracy["fine_tuned"] = _accuracy(student, val_set, batch, progress)
