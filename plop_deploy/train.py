@@ -81,11 +81,16 @@ def cpu_has_native_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool:
     return any(flag in read_cpuinfo(str(cpuinfo))[1] for flag in _BF16_FLAGS)
 
 
-def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
-    """"fp32" or "bf16" for ``precision`` (one of :data:`PRECISIONS`) on ``device``."""
+def check_precision(precision: str) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else a PlopError naming them."""
     if precision not in PRECISIONS:
         raise PlopError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-    if precision == "auto":
+    return precision
+
+
+def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
+    """"fp32" or "bf16" for ``precision`` (one of :data:`PRECISIONS`) on ``device``."""
+    if check_precision(precision) == "auto":
         return "bf16" if torch.device(device).type == "cpu" and cpu_has_native_bf16() else "fp32"
     return precision
 
@@ -291,8 +296,7 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
         raise PlopError(f"departure_init must be a finite number > 0, got {departure_init}")
     if len(train_set) == 0:
         raise DataError("the training split is empty; build samples first (plop-data build)")
-    if precision not in PRECISIONS:
-        raise PlopError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+    check_precision(precision)
     out = Path(out)
     lr = default_lr(config) if lr is None else float(lr)
     loss_config = LossConfig() if loss_config is None else loss_config
