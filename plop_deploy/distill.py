@@ -129,9 +129,11 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
     use_teacher = teacher is not None and ft.distill_weight > 0
     precision = resolve_precision(ft.precision)
     student.encoder_dtype = encoder_dtype(precision)
+    student.conv_memory_format_(torch.channels_last)  # as plop-train: NHWC convolutions are faster
     if use_teacher:
         teacher.eval()
         teacher.encoder_dtype = encoder_dtype(precision)
+        teacher.conv_memory_format_(torch.channels_last)
     frozen = [] if trainable is None else [name for name, _ in student.named_children() if name not in trainable]
     for name in frozen:
         getattr(student, name).requires_grad_(False)
@@ -169,8 +171,10 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
     student.emit_log_pi = False
     student.requires_grad_(True)
     student.encoder_dtype = None
+    student.conv_memory_format_(torch.contiguous_format)
     if use_teacher:
         teacher.encoder_dtype = None
+        teacher.conv_memory_format_(torch.contiguous_format)
     student.eval()
     tenth = max(1, len(history) // 10)
 

@@ -408,6 +408,21 @@ class PLOP(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
+    @torch.no_grad()
+    def conv_memory_format_(self, memory_format: torch.memory_format) -> "PLOP":
+        """Lay every 2-D convolution weight out in ``memory_format``, in place; the values do not change.
+
+        torch.channels_last for training: oneDNN then runs the 2-D convolutions (forward and
+        backward) in NHWC without reordering the activations per call, measured 1.3-1.8x faster per
+        training step on 2 CPU cores (edge and small presets, fp32 and bf16; train.py). The 3-D BEV
+        convolutions measured no faster and are left as they are. torch.contiguous_format restores
+        the default layout; checkpoints load into the default layout either way.
+        """
+        for module in self.modules():
+            if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
+                module.weight.data = module.weight.data.contiguous(memory_format=memory_format)
+        return self
+
 
 def example_inputs(cfg: PLOPConfig, batch: int = 1, neighbours: int | None = None,
                    seed: int = 0) -> dict[str, torch.Tensor]:

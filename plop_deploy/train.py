@@ -363,6 +363,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
         best_score, history = state["best_score"], list(state["history"])
         torch.set_rng_state(state["rng_torch"])
 
+    model.conv_memory_format_(torch.channels_last)  # NHWC convolutions: faster steps, same values
     net = DistributedDataParallel(model) if d.enabled else model
     sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank, shuffle=True, seed=seed)
     steps_per_epoch = math.ceil(len(sampler) / batch_size)

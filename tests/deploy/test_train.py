@@ -355,3 +355,26 @@ def test_auto_precision_follows_the_cpu_flags(tmp_path: Path, monkeypatch: pytes
     monkeypatch.setattr(train_module, "cpu_has_native_bf16", lambda: False)
     assert train_module.resolve_precision("auto") == "fp32"
     assert train_module.resolve_precision("bf16") == "bf16"
+
+
+def test_channels_last_training_keeps_the_values_and_saves_the_default_layout(tmp_path: Path) -> None:
+    model = PLOP(TINY).eval()
+    convs = [m for m in model.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))]
+    before = {name: p.clone() for name, p in model.named_parameters()}
+    inputs = model_inputs(collate([SyntheticSet(2)[i] for i in range(2)]))
+    with torch.no_grad():
+        plain = model(**inputs)
+        model.conv_memory_format_(torch.channels_last)
+        assert all(c.weight.is_contiguous(memory_format=torch.channels_last) for c in convs)
+        assert not all(c.weight.is_contiguous() for c in convs)  # really re-laid (not only 1x1 kernels)
+        nhwc = model(**inputs)
+    for name, p in model.named_parameters():
+        assert torch.equal(p, before[name]), name  # same values, another layout
+    for name, value in plain.items():
+        assert torch.allclose(nhwc[name], value, rtol=1e-4, atol=1e-4), name  # other summation order only
+    model.conv_memory_format_(torch.contiguous_format)
+    assert all(c.weight.is_contiguous() for c in convs)
+
+    result = _run(tmp_path, epochs=1, refit_weights=False)  # plop-train trains in channels_last
+    loaded, _ = load_checkpoint(result["best"])
+    assert all(p.is_contiguous() for p in loaded.parameters())  # the export sees the default layout
