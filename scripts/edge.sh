@@ -9,10 +9,11 @@
 # (symlinked) that benchmarks/run_paper.sh builds too: the main job's dataset folder is only read.
 # EPOCHS x 232 steps (3712 training samples of the 160-scene main job, batch 16) is the schedule;
 # MAX_STEPS bounds the run. PRECISION (plop-train --precision, default auto): on a CPU with AMX or
-# AVX-512 BF16 the encoders train under bf16 autocast, 1.0 s a step on 2 AMX cores against 2.6 s in
-# fp32 (equal-step validation no worse, issue-11 note). Measured there: 5 epochs (the default) 30.6
-# minutes, test ego minADE_12 0.539 m; 6 epochs 35.0 minutes, 0.595 m. Without BF16 the default is
-# 3 epochs in fp32 (about the same time on a CPU as fast as this one).
+# AVX-512 BF16 the encoders train under bf16 autocast. With channels-last convolutions (plop-train's
+# default) a step takes 0.9-1.0 s on 2 AMX cores in bf16 and 1.4 s in fp32. Measured there: 5 epochs
+# (the default) in 20.5 minutes of training, 21.1 minutes for the whole `make edge`; test ego
+# minADE_12 0.622 m (0.33x CV). Without BF16 the default is 3 epochs in fp32 (16 minutes of steps at
+# this CPU's fp32 speed; a slower CPU has the margin).
 set -euo pipefail
 WORK=${1:-work}
 BIN=${BIN:-.venv/bin}
