@@ -68,6 +68,17 @@ echo "=== engine=auto on the default INT8 bundles: what it picks, and what that 
 "$BIN/plop-bench" "${int8_default[@]}" \
     --fps --engine auto --threads 2 --cores 0,1 --data "$PDATA" --duration "$DURATION" --warmup "$WARMUP" \
     --repeats "$REPEATS" --json benchmarks/results_auto.json
+capped=()
+if [ -f "$PAPER/bundles/no-seg-int8/plop.json" ] && [ "${NOAMX:-1}" = "1" ]; then
+    # A CPU without AMX (AVX-512 VNNI + BF16, e.g. an AMD EPYC Zen 4), emulated on this one: oneDNN (OpenVINO,
+    # torch) capped to AVX512_CORE_BF16 in a run of its own, for issue 12's roofline and torch.compile targets
+    # there. NOAMX=0 skips it.
+    echo "=== without AMX (oneDNN capped to AVX512_CORE_BF16): no-seg INT8 against the torch peers"
+    "$BIN/plop-bench" "$PAPER/bundles/no-seg-int8" --fps --engine onnxruntime,openvino --threads 2 --cores 0,1 \
+        --data "$PDATA" --duration "$DURATION" --warmup "$WARMUP" --repeats "$REPEATS" --vs-torch "$PAPER/paper.pt" \
+        --torch-peers torch-compile-bf16,torch-pt2e-int8 --max-isa AVX512_CORE_BF16 --json benchmarks/results_noamx.json
+    capped=(--capped benchmarks/results_noamx.json)
+fi
 echo "=== load after: $(cut -d' ' -f1-3 /proc/loadavg)"
 "$BIN/python" benchmarks/write_results.py benchmarks/results.json --auto benchmarks/results_auto.json \
-    --recipes benchmarks/recipes.json --out benchmarks/RESULTS.md --command "benchmarks/run_paper.sh $WORK"
+    --recipes benchmarks/recipes.json --out benchmarks/RESULTS.md --command "benchmarks/run_paper.sh $WORK" "${capped[@]}"

@@ -1,7 +1,8 @@
 """Turn plop-bench JSON reports into benchmarks/RESULTS.md: machine, command, targets, every case.
 
     python benchmarks/write_results.py benchmarks/results.json --out benchmarks/RESULTS.md --command "..." \\
-        [--extra more.json ...] [--auto benchmarks/results_auto.json] [--recipes benchmarks/recipes.json]
+        [--extra more.json ...] [--auto benchmarks/results_auto.json] [--recipes benchmarks/recipes.json] \\
+        [--capped benchmarks/results_noamx.json]
 """
 
 from __future__ import annotations
@@ -68,6 +69,33 @@ def targets_table(report: dict) -> str:
     return "\n".join(rows)
 
 
+def capped_targets_table(report: dict) -> str:
+    """Issue 12's targets for a machine without AMX, read off a run with oneDNN capped below AMX."""
+    results = [r for r in report["results"] if "end_to_end" in r]
+    rows = ["| target | goal | measured | met |", "|---|---|---|---|"]
+    ours = [r for r in results if not r["engine"].startswith("torch") and r.get("precision") == "int8"
+            and (r.get("roofline") or {}).get("fraction") is not None]
+    best = max(ours, key=lambda r: r["engine_only"]["fps"] if "engine_only" in r else 0.0, default=None)  # best engine
+    if best is None:
+        rows.append("| best INT8 engine within 1.5x of the INT8 roofline | >= 67 % of peak | not measured | - |")
+    else:
+        roof = best["roofline"]
+        rows.append(f"| best INT8 engine within 1.5x of the INT8 roofline (whole graph's multiply-adds over the "
+                    f"engine-only p50) | >= 67 % of {roof['peak_gmacs']:.0f} GMAC/s ({roof['kind']}) | "
+                    f"{100 * roof['fraction']:.1f} % = {1 / roof['fraction']:.2f}x the roofline time "
+                    f"({best['variant']} {best['engine']}, engine {_fps(best, 'engine_only')}) | "
+                    f"{'yes' if roof['fraction'] >= 1 / 1.5 else 'no'} |")
+    peer = _best([r for r in results if "x_torch_compile_bf16" in r["end_to_end"]])
+    if peer is None:
+        rows.append("| best bundle against torch.compile BF16 (fair), same run | >= 2.5x | not measured | - |")
+    else:
+        ratio = peer["end_to_end"]["x_torch_compile_bf16"]
+        rows.append(f"| best bundle against torch.compile BF16 (fair), same run | >= 2.5x | {ratio:.2f}x "
+                    f"({peer['variant']} {peer['precision']} {peer['engine']}, {_fps(peer)}) | "
+                    f"{'yes' if ratio >= 2.5 else 'no'} |")
+    return "\n".join(rows)
+
+
 def kernels_table(report: dict) -> str:
     rows = ["| bundle | engine | conv kernels that ran | integer convs | roofline (engine p50) | basis | warning |",
             "|---|---|---|---|---|---|---|"]
@@ -130,6 +158,8 @@ def main() -> None:
     p.add_argument("--command", required=True, help="the command that produced the report")
     p.add_argument("--auto", default=None, help="plop-bench report of --engine auto")
     p.add_argument("--recipes", default=None, help="benchmarks/recipes.py report (recipe x engine x ISA)")
+    p.add_argument("--capped", default=None, help="plop-bench report of the same bundles run with --max-isa (a CPU "
+                                                  "without AMX, emulated by capping oneDNN on this one)")
     args = p.parse_args()
     report = json.loads(Path(args.report).read_text())
     for extra in args.extra:
@@ -189,6 +219,18 @@ def main() -> None:
         text += ["## engine=\"auto\"", "", auto_table(json.loads(Path(args.auto).read_text())), ""]
     if args.recipes and Path(args.recipes).is_file():
         text += ["## INT8 recipes: recipe x engine x ISA", "", recipes_table(json.loads(Path(args.recipes).read_text())), ""]
+    if args.capped and Path(args.capped).is_file():
+        capped = json.loads(Path(args.capped).read_text())
+        cap = capped["machine"]["cpu"].get("isa_cap") or "?"
+        text += [f"## Without AMX: oneDNN capped to {cap} on this machine (a proxy)", "",
+                 f"Measured {capped['created']}: the no-seg INT8 bundle and the torch peers in a run of their own with "
+                 f"`plop-bench --max-isa {cap}` "
+                 "(ONEDNN_MAX_CPU_ISA and OV_CPU_MAX_ISA, set before any engine loads): OpenVINO and torch then run the "
+                 "kernels of a CPU with AVX-512 VNNI and BF16 but no AMX, such as an AMD EPYC (Zen 4); ONNX Runtime "
+                 "(MLAS) is not capped and runs the VNNI kernels it runs anyway. A proxy, not such a CPU: Zen 4 "
+                 "issues 512-bit operations on 256-bit units and its clocks differ (the earlier EPYC measured VGG16 "
+                 "no-seg INT8 at 10.9-13.6 FPS end to end). Raw report: `benchmarks/results_noamx.json`.", "",
+                 capped_targets_table(capped), "", format_markdown(capped), "", kernels_table(capped), ""]
     Path(args.out).write_text("\n".join(text))
 
 

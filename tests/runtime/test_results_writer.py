@@ -1,0 +1,48 @@
+"""benchmarks/write_results.py: the targets of a capped (no-AMX proxy) run are read off the report, not typed."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _writer():
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        spec = importlib.util.spec_from_file_location("write_results", BENCHMARKS / "write_results.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+
+
+def _case(engine: str, e2e: float, engine_fps: float | None = None, fraction: float | None = None,
+          x_compile: float | None = None) -> dict:
+    r = {"engine": engine, "variant": "no-seg", "precision": "bf16-autocast" if engine.startswith("torch") else "int8",
+         "end_to_end": {"fps": e2e}}
+    if engine_fps is not None:
+        r["engine_only"] = {"fps": engine_fps}
+    if fraction is not None:
+        r["roofline"] = {"fraction": fraction, "peak_gmacs": 666.0, "kind": "avx512-vnni-int8"}
+    if x_compile is not None:
+        r["end_to_end"]["x_torch_compile_bf16"] = x_compile
+    return r
+
+
+def test_capped_targets_take_the_fastest_engine_and_the_same_run_ratio():
+    w = _writer()
+    report = {"results": [_case("onnxruntime", 11.0, 12.0, 0.50, 1.9), _case("openvino", 13.0, 15.0, 0.70, 2.6),
+                          _case("torch-compile-bf16", 5.0)]}
+    table = w.capped_targets_table(report)
+    roof, peer = table.splitlines()[2:4]
+    assert "70.0 % = 1.43x the roofline time (no-seg openvino" in roof and roof.endswith("| yes |")
+    assert "2.60x (no-seg int8 openvino" in peer and peer.endswith("| yes |")
+    report["results"][1]["roofline"]["fraction"] = 0.60  # 1.67x the roofline time: missed
+    report["results"][1]["end_to_end"]["x_torch_compile_bf16"] = 2.4
+    roof, peer = w.capped_targets_table(report).splitlines()[2:4]
+    assert roof.endswith("| no |") and peer.endswith("| no |")
+    assert "not measured" in w.capped_targets_table({"results": [_case("torch-compile-bf16", 5.0)]})
