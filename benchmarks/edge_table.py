@@ -48,6 +48,7 @@ RUNS = (  # (bench json, engine, column label)
     ("bench-avx2", "openvino", "OpenVINO capped AVX2"),
 )
 TARGETS = {"no-seg": 60.0, "ego-only": 70.0, "full": 30.0}
+SEED_RATIO = "50"  # the ratio whose distilled and plain fine-tunes are repeated with more seeds (run_edge.sh SEEDS)
 
 
 def _load(path: Path) -> dict | None:
@@ -86,6 +87,26 @@ def accuracy_rows(edge: Path) -> list[dict]:
         if row["name"] == "edge":
             row["params"] = source_params
     return rows
+
+
+def seed_runs(edge: Path, ratio: str = SEED_RATIO) -> dict[str, list[dict]]:
+    """Per fine-tuning mode ("distill", "plain"): the test accuracy of every seed at ``ratio`` (seed 0 is the
+    main rows' edge-pNN-MODE; seeds s >= 1 are edge-pNN-MODE-sS, `plop-compress --seed S`)."""
+    out: dict[str, list[dict]] = {}
+    for mode in ("distill", "plain"):
+        runs = []
+        for path in [edge / f"eval-edge-p{ratio}-{mode}.json", *sorted(edge.glob(f"eval-edge-p{ratio}-{mode}-s*.json"))]:
+            report = _load(path)
+            if report is not None:
+                seed = 0 if path.stem.endswith(mode) else int(path.stem.rsplit("-s", 1)[1])
+                runs.append({"seed": seed, **accuracy(report)})
+        out[mode] = runs
+    return out
+
+
+def _spread(runs: list[dict], key: str) -> str:
+    values = [r[key] for r in runs]
+    return f"{sum(values) / len(values):.3f} ({min(values):.3f}-{max(values):.3f})"
 
 
 def refresh_warning(result: dict) -> dict:
@@ -203,6 +224,16 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
                 lines += ["", f"Zeroing the camera image moves the ego test metrics by up to {100 * change:.1f} %: "
                           "the trajectories use the image."]
         lines.append("")
+        seeds = seed_runs(edge)
+        if min(len(v) for v in seeds.values()) > 1:
+            lines += [f"### Distilled against plain fine-tuning at {SEED_RATIO} %, over seeds", "",
+                      "The same pruned model fine-tuned with each seed (`plop-compress --seed S`: the sampled batches "
+                      "and the initial order differ); mean (min-max) over the seeds, test split.", "",
+                      f"| fine-tune | seeds | ego minADE_{K} | ego confADE | ego MR_1 |", "|---|---|---:|---:|---:|"]
+            for mode, runs in seeds.items():
+                lines.append(f"| {mode} | {', '.join(str(r['seed']) for r in runs)} | {_spread(runs, 'ego_minADE')} | "
+                             f"{_spread(runs, 'ego_confADE')} | {_spread(runs, 'ego_MR1')} |")
+            lines.append("")
         frozen = next((r["frozen"] for r in acc if r.get("frozen")), None)
         if frozen:
             lines += [f"Fine-tuning trains the image path only; frozen (the source's weights): {', '.join(frozen)}. "
@@ -226,11 +257,12 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
             lines.append(f"- {column}: {', '.join(kinds)}")
         lines.append("")
 
-    lines += targets(acc, speed, base)
+    lines += targets(acc, speed, base, seed_runs(edge))
     return "\n".join(lines) + "\n", acc, speed
 
 
-def targets(acc: list[dict], speed: list[dict], base: dict | None) -> list[str]:
+def targets(acc: list[dict], speed: list[dict], base: dict | None, seeds: dict[str, list[dict]] | None = None
+            ) -> list[str]:
     """The issue's targets against the figures above (the capped AVX-512 VNNI column stands in for the CPU
     without AMX)."""
     column = "OpenVINO capped AVX-512 VNNI"
@@ -262,6 +294,18 @@ def targets(acc: list[dict], speed: list[dict], base: dict | None) -> list[str]:
                 out.append(f"| {ratio} % pruned: distilled better than plain | ego minADE_{K} {dist['ego_minADE']:.3f} "
                            f"vs {plain['ego_minADE']:.3f}, confADE {dist['ego_confADE']:.3f} vs "
                            f"{plain['ego_confADE']:.3f} | {'better on both' if better else 'not better on both'} |")
+        if seeds and min(len(v) for v in seeds.values()) > 1:
+            mean = {mode: {key: sum(r[key] for r in runs) / len(runs) for key in ("ego_minADE", "ego_confADE")}
+                    for mode, runs in seeds.items()}
+            d, p = mean["distill"], mean["plain"]
+            # Measurably better: the distilled mean below the plain one on both metrics, and the distilled
+            # seeds' worst no worse than the plain seeds' mean (the spread does not swallow the difference).
+            worst = {key: max(r[key] for r in seeds["distill"]) for key in d}
+            measurable = all(d[k] < p[k] and worst[k] <= p[k] for k in d)
+            out.append(f"| {SEED_RATIO} % pruned, {len(seeds['distill'])} / {len(seeds['plain'])} seeds: distilled "
+                       f"measurably better than plain | mean ego minADE_{K} {d['ego_minADE']:.3f} vs "
+                       f"{p['ego_minADE']:.3f}, confADE {d['ego_confADE']:.3f} vs {p['ego_confADE']:.3f} | "
+                       f"{'met' if measurable else 'missed'} |")
     return out + [""]
 
 

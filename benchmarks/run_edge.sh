@@ -7,7 +7,8 @@
 #
 #   benchmarks/run_edge.sh [WORK_DIR]      (after `make edge`; `make edge-table`)
 #
-# STEPS fine-tuning steps of batch 16 per pruned model (default 200), PRECISION as plop-train's;
+# STEPS fine-tuning steps of batch 16 per pruned model (default 200), PRECISION as plop-train's; SEEDS the
+# extra fine-tuning seeds of the 50 % distilled / plain pair (default "1 2");
 # SKIP_BENCH=1 stops before the timed runs (build on any cores, time later on 2 quiet ones). The VGG16
 # paper no-seg INT8 bundle of `make bench` (WORK/paper/bundles/no-seg-int8) and the random-weight
 # backbone bundles of `benchmarks/backbones.py --phase export --out WORK/backbones` join the speed
@@ -43,6 +44,20 @@ for spec in 50:none 25:distill 50:distill 50:plain 75:distill 75:plain; do
     [ -f "$EDGE/$name.pt" ] || "$BIN/plop-compress" "$EDGE/edge.pt" --data "$PDATA" --ratio "0.$ratio" \
         --out "$EDGE/$name.pt" --json "$EDGE/compress-$name.json" --eval-samples 128 --no-progress "${flags[@]}" > /dev/null
     evaluate "$name" "$EDGE/$name.pt"
+done
+
+# The distilled-against-plain comparison at 50 % repeated with other seeds (SEEDS, default "1 2"; SEEDS= skips):
+# single fine-tuning runs differ by more than the two methods do.
+for seed in ${SEEDS-1 2}; do
+    for mode in distill plain; do
+        name=edge-p50-$mode-s$seed
+        flags=(--steps "$STEPS" --batch-size 16 --precision "$PRECISION" --seed "$seed")
+        [ "$mode" = plain ] && flags+=(--no-distill)
+        echo "=== plop-compress $name"
+        [ -f "$EDGE/$name.pt" ] || "$BIN/plop-compress" "$EDGE/edge.pt" --data "$PDATA" --ratio 0.5 \
+            --out "$EDGE/$name.pt" --json "$EDGE/compress-$name.json" --eval-samples 128 --no-progress "${flags[@]}" > /dev/null
+        evaluate "$name" "$EDGE/$name.pt"
+    done
 done
 
 export_one() {  # bundle-name checkpoint variant-flag [extra flags]
