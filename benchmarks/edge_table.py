@@ -202,7 +202,6 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
                          f"{r['ego_confADE']:.3f} ({r['ego_confADE'] / r['ego_cv']:.2f}x) | {r['ego_MR1']:.3f} | "
                          f"{r['nbr_minADE']:.3f} | {r['nbr_confADE']:.3f} | {d('ego_minADE')} | {d('ego_confADE')} | "
                          f"{ft} | {r['how']} |")
-        lines.append("")
         ablation = _load(edge / "no_image.json")
         if ablation:
             with_img, without = ablation["image"], ablation["zero_image"]
@@ -212,17 +211,19 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
                          f"{100 * (without['ego']['minADE_12'] / with_img['ego']['minADE_12'] - 1):+.1f} % | "
                          f"{100 * (without['ego']['confADE'] / with_img['ego']['confADE'] - 1):+.1f} % | - | "
                          "`benchmarks/image_ablation.py` |")
-            change = max(abs(without["ego"][k] / with_img["ego"][k] - 1) for k in ("minADE_12", "confADE"))
-            if change < 0.01:
+            changes = {k: without["ego"][k] / with_img["ego"][k] - 1 for k in ("minADE_12", "confADE")}
+            worse = max(changes.values())  # > 0: zeroing the camera costs accuracy
+            moves = ", ".join(f"{k} {100 * v:+.1f} %" for k, v in changes.items())
+            if worse < 0.01:
                 lines += ["", f"**The edge model's trajectories do not use the camera** on this data: with every "
-                          f"image zeroed its ego test metrics move by at most {100 * change:.1f} % (row above). The "
+                          f"image zeroed its ego test metrics are no worse ({moves}; row above). The "
                           "trajectories come from the BEV, the tracks and the command; pruning the image path "
                           "therefore cannot cost trajectory accuracy here, and these pruning rows measure the "
                           "fine-tuning's drift, not the image encoder's worth. Real camera data (nuScenes) is "
                           "needed for that."]
             else:
-                lines += ["", f"Zeroing the camera image moves the ego test metrics by up to {100 * change:.1f} %: "
-                          "the trajectories use the image."]
+                lines += ["", f"Zeroing the camera image makes the ego test metrics worse ({moves}): the "
+                          "trajectories use the image."]
         lines.append("")
         seeds = seed_runs(edge)
         if min(len(v) for v in seeds.values()) > 1:
