@@ -55,14 +55,14 @@ bench: setup
 	$(BIN)/python -c 'import torchao' 2>/dev/null || $(BIN)/pip install "$(TORCHAO_REQ)"
 	BIN=$(BIN) benchmarks/run_paper.sh $(WORK)
 
-# The edge preset (issue 11) at 224 x 400 on 2 cores, 30.6 minutes on 2 AMX cores (after `make all`):
+# The edge preset (issue 11) at 224 x 400 on 2 cores, 21 minutes on 2 AMX cores (18 of them training) (after `make all`):
 # WORK/edge/edge.pt and its test-split report beside constant velocity.
 edge: setup
 	BIN=$(BIN) scripts/edge.sh $(WORK)
 
 # The issue-11 table (after `make edge`): prune at 25/50/75 % (distilled and plain), score on the test
 # split, export INT8 bundles, plop-bench natively and with oneDNN capped to AVX-512 VNNI / AVX2
-# (a CPU without AMX): benchmarks/EDGE.md and benchmarks/edge.png. About 45 minutes on 2 cores.
+# (a CPU without AMX): benchmarks/EDGE.md and benchmarks/edge.png. About 45 minutes on 2 cores (44 measured, with the seed repeats).
 edge-table: setup
 	BIN=$(BIN) benchmarks/run_edge.sh $(WORK)
 
