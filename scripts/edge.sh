@@ -11,7 +11,8 @@
 # MAX_STEPS bounds the run. PRECISION (plop-train --precision, default auto): on a CPU with AMX or
 # AVX-512 BF16 the encoders train under bf16 autocast. With channels-last convolutions (plop-train's
 # default) a step takes 0.9-1.0 s on 2 AMX cores in bf16 and 1.4 s in fp32. Measured there: 5 epochs
-# (the default) in 20.5 minutes of training, 21.1 minutes for the whole `make edge`; test ego
+# (the default) in 20.5 minutes of training, 21.1 minutes for the whole `make edge` (a fresh rerun on
+# another machine of the kind: 18.1 / 21.0, the same test metrics to the last digit); test ego
 # minADE_12 0.622 m (0.33x CV). Without BF16 the default is 3 epochs in fp32 (16 minutes of steps at
 # this CPU's fp32 speed; a slower CPU has the margin).
 set -euo pipefail
