@@ -91,7 +91,8 @@ def accuracy_rows(edge: Path) -> list[dict]:
 
 def seed_runs(edge: Path, ratio: str = SEED_RATIO) -> dict[str, list[dict]]:
     """Per fine-tuning mode ("distill", "plain"): the test accuracy of every seed at ``ratio`` (seed 0 is the
-    main rows' edge-pNN-MODE; seeds s >= 1 are edge-pNN-MODE-sS, `plop-compress --seed S`)."""
+    main rows' edge-pNN-MODE; seeds s >= 1 are edge-pNN-MODE-sS, `plop-compress --seed S`); empty unless
+    every mode was run with more than one seed."""
     out: dict[str, list[dict]] = {}
     for mode in ("distill", "plain"):
         runs = []
@@ -101,12 +102,16 @@ def seed_runs(edge: Path, ratio: str = SEED_RATIO) -> dict[str, list[dict]]:
                 seed = 0 if path.stem.endswith(mode) else int(path.stem.rsplit("-s", 1)[1])
                 runs.append({"seed": seed, **accuracy(report)})
         out[mode] = runs
-    return out
+    return out if min(len(runs) for runs in out.values()) > 1 else {}
+
+
+def _mean(runs: list[dict], key: str) -> float:
+    return sum(r[key] for r in runs) / len(runs)
 
 
 def _spread(runs: list[dict], key: str) -> str:
     values = [r[key] for r in runs]
-    return f"{sum(values) / len(values):.3f} ({min(values):.3f}-{max(values):.3f})"
+    return f"{_mean(runs, key):.3f} ({min(values):.3f}-{max(values):.3f})"
 
 
 def refresh_warning(result: dict) -> dict:
@@ -162,6 +167,7 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
     acc = accuracy_rows(edge)
     speed, runs = speed_rows(work)
     base = next((r for r in acc if r["name"] == "edge"), None)
+    seeds = seed_runs(edge)
     lines = ["# Edge models: lighter backbones and channel pruning (issue 11)", ""]
     native = runs.get("bench-native")
     if native:
@@ -225,8 +231,7 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
                 lines += ["", f"Zeroing the camera image makes the ego test metrics worse ({moves}): the "
                           "trajectories use the image."]
         lines.append("")
-        seeds = seed_runs(edge)
-        if min(len(v) for v in seeds.values()) > 1:
+        if seeds:
             lines += [f"### Distilled against plain fine-tuning at {SEED_RATIO} %, over seeds", "",
                       "The same pruned model fine-tuned with each seed (`plop-compress --seed S`: the sampled batches "
                       "and the initial order differ); mean (min-max) over the seeds, test split.", "",
@@ -258,7 +263,7 @@ def build(work: Path, command: str) -> tuple[str, list[dict], list[dict]]:
             lines.append(f"- {column}: {', '.join(kinds)}")
         lines.append("")
 
-    lines += targets(acc, speed, base, seed_runs(edge))
+    lines += targets(acc, speed, base, seeds)
     return "\n".join(lines) + "\n", acc, speed
 
 
@@ -295,8 +300,8 @@ def targets(acc: list[dict], speed: list[dict], base: dict | None, seeds: dict[s
                 out.append(f"| {ratio} % pruned: distilled better than plain | ego minADE_{K} {dist['ego_minADE']:.3f} "
                            f"vs {plain['ego_minADE']:.3f}, confADE {dist['ego_confADE']:.3f} vs "
                            f"{plain['ego_confADE']:.3f} | {'better on both' if better else 'not better on both'} |")
-        if seeds and min(len(v) for v in seeds.values()) > 1:
-            mean = {mode: {key: sum(r[key] for r in runs) / len(runs) for key in ("ego_minADE", "ego_confADE")}
+        if seeds:
+            mean = {mode: {key: _mean(runs, key) for key in ("ego_minADE", "ego_confADE")}
                     for mode, runs in seeds.items()}
             d, p = mean["distill"], mean["plain"]
             # Measurably better: the distilled mean below the plain one on both metrics, and the distilled

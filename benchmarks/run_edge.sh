@@ -36,28 +36,21 @@ echo "=== does the edge model use the camera? (test split, images zeroed)"
 [ -f "$EDGE/no_image.json" ] || "$BIN/python" benchmarks/image_ablation.py "$EDGE/edge.pt" --data "$PDATA" \
     --json "$EDGE/no_image.json"
 
-for spec in 50:none 25:distill 50:distill 50:plain 75:distill 75:plain; do
-    ratio=${spec%%:*} mode=${spec##*:} name=edge-p${spec%%:*}-${spec##*:}
-    flags=(--steps "$STEPS" --batch-size 16 --precision "$PRECISION")
+compress_one() {  # ratio-percent mode(none|distill|plain) [seed]: prune, fine-tune, score on the test split
+    local ratio=$1 mode=$2 seed=${3-} name=edge-p$1-$2${3:+-s$3}
+    local flags=(--steps "$STEPS" --batch-size 16 --precision "$PRECISION" ${seed:+--seed "$seed"})
     case $mode in none) flags=(--steps 0) ;; plain) flags+=(--no-distill) ;; esac
     echo "=== plop-compress $name"
     [ -f "$EDGE/$name.pt" ] || "$BIN/plop-compress" "$EDGE/edge.pt" --data "$PDATA" --ratio "0.$ratio" \
         --out "$EDGE/$name.pt" --json "$EDGE/compress-$name.json" --eval-samples 128 --no-progress "${flags[@]}" > /dev/null
     evaluate "$name" "$EDGE/$name.pt"
-done
+}
+for spec in 50:none 25:distill 50:distill 50:plain 75:distill 75:plain; do compress_one "${spec%%:*}" "${spec##*:}"; done
 
 # The distilled-against-plain comparison at 50 % repeated with other seeds (SEEDS, default "1 2"; SEEDS= skips):
 # single fine-tuning runs differ by more than the two methods do.
 for seed in ${SEEDS-1 2}; do
-    for mode in distill plain; do
-        name=edge-p50-$mode-s$seed
-        flags=(--steps "$STEPS" --batch-size 16 --precision "$PRECISION" --seed "$seed")
-        [ "$mode" = plain ] && flags+=(--no-distill)
-        echo "=== plop-compress $name"
-        [ -f "$EDGE/$name.pt" ] || "$BIN/plop-compress" "$EDGE/edge.pt" --data "$PDATA" --ratio 0.5 \
-            --out "$EDGE/$name.pt" --json "$EDGE/compress-$name.json" --eval-samples 128 --no-progress "${flags[@]}" > /dev/null
-        evaluate "$name" "$EDGE/$name.pt"
-    done
+    for mode in distill plain; do compress_one 50 "$mode" "$seed"; done
 done
 
 export_one() {  # bundle-name checkpoint variant-flag [extra flags]
