@@ -7,7 +7,8 @@ implementations interleaved (same load for both): the newest sweep reduced to ce
 (``frame_cells``), the 20-frame re-binning (``render_stack``), the camera resize (both
 ``image_resize`` settings) and normalise, a whole ``InputBuilder.push + build`` (each resize
 setting), and the post-processing (output checks, ranking and sampling of
-the ego and 10 neighbours on engine-shaped outputs). The previous implementations are the
+the ego and 10 neighbours on engine-shaped outputs). "NumPy form" rows run what an install
+without a C compiler runs (``plop_runtime.native``). The previous implementations are the
 references kept in ``tests/runtime/test_bev.py`` and ``test_preprocess.py`` (which prove the
 outputs bit-identical). Prints median and minimum ms of each, the cores and the load average.
 """
@@ -15,6 +16,7 @@ outputs bit-identical). Prints median and minimum ms of each, the cores and the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -32,6 +34,18 @@ def _time(fn, reps: int) -> tuple[float, float]:
         fn()
         t.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(t)), 1e3 * float(min(t))
+
+
+@contextlib.contextmanager
+def numpy_forms():
+    """Run the tick's NumPy forms (what an install without a C compiler runs) inside the block."""
+    from plop_runtime import native
+
+    kernels, native.kernels = native.kernels, None
+    try:
+        yield
+    finally:
+        native.kernels = kernels
 
 
 def main() -> None:
@@ -69,15 +83,21 @@ def main() -> None:
     for _ in range(2):  # interleave the pairs twice
         rows.append(("frame_cells, previous", _time(lambda: _reference_frame_cells(frame.lidar, frame.detections, cfg), args.reps)))
         rows.append(("frame_cells, now", _time(lambda: bev.frame_cells(frame.lidar, frame.detections, cfg), args.reps)))
+        with numpy_forms():
+            rows.append(("frame_cells, now, NumPy form", _time(lambda: bev.frame_cells(frame.lidar, frame.detections, cfg), args.reps)))
         rows.append(("render_stack (20 frames), previous", _time(lambda: _reference_render_stack(history, pose, cfg), args.reps)))
         rows.append(("render_stack (20 frames), now", _time(lambda: bev.render_stack(history, pose, cfg, out), args.reps)))
+        with numpy_forms():
+            rows.append(("render_stack (20 frames), now, NumPy form", _time(lambda: bev.render_stack(history, pose, cfg, out), args.reps)))
     resized = resize_image(frame.image, cfg)
     buf = np.empty((3,) + cfg.image_size, np.float32)
-    linear = cfg.replace(image_resize="linear")
-    rows.append(("resize_image, image_resize='area'", _time(lambda: resize_image(frame.image, cfg), args.reps)))
+    area, linear = cfg.replace(image_resize="area"), cfg.replace(image_resize="linear")
+    rows.append(("resize_image, image_resize='area'", _time(lambda: resize_image(frame.image, area), args.reps)))
     rows.append(("resize_image, image_resize='linear'", _time(lambda: resize_image(frame.image, linear), args.reps)))
     rows.append(("normalise_image, previous (float32 arithmetic)", _time(lambda: _reference_normalise(resized, cfg, out=buf), args.reps)))
     rows.append(("normalise_image, now (lookup tables)", _time(lambda: normalise_image(resized, cfg, out=buf), args.reps)))
+    with numpy_forms():
+        rows.append(("normalise_image, now, NumPy form (cv2.split + cv2.LUT)", _time(lambda: normalise_image(resized, cfg, out=buf), args.reps)))
     rest = frames[cfg.bev_frames + 1:]
 
     def push_build(config):
@@ -95,8 +115,11 @@ def main() -> None:
             k["i"] += 1
         return tick
 
-    for name, config in (("area", cfg), ("linear", linear)):
+    for name, config in (("area", area), ("linear", linear)):
         rows.append((f"InputBuilder.push + build, image_resize='{name}'", _time(push_build(config), min(args.reps, 200))))
+        with numpy_forms():
+            rows.append((f"InputBuilder.push + build, image_resize='{name}', NumPy forms",
+                         _time(push_build(config), min(args.reps, 200))))
     rng = np.random.default_rng(0)
     k, d, t, n = cfg.num_modes, cfg.degree, cfg.horizon, cfg.max_neighbours
     logits = rng.normal(size=(1 + n, k))

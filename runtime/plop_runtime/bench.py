@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from . import native
 from .errors import ConfigError, PlopError
 from .sysinfo import cpu_clock_ghz, cpu_info, library_versions, load_average, memory_total_gib
 
@@ -402,7 +403,9 @@ def run_bench(settings: BenchSettings, progress: bool = True) -> dict[str, Any]:
     clock, clock_source = cpu_clock_ghz()
     return {"format": "plop-bench", "version": 2,
             "machine": {"cpu": cpu_info(), "memory_gib": memory_total_gib(), "clock_ghz": clock,
-                        "clock_source": clock_source, "load_average_end": load_average()},
+                        "clock_source": clock_source, "load_average_end": load_average(),
+                        # the tick's BEV binning and normalisation: compiled (_kernels.c) or the NumPy forms
+                        "tick_kernels": native.TICK_KERNELS},
             "versions": library_versions(), "settings": asdict(settings), "results": results,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
@@ -506,7 +509,8 @@ def format_markdown(report: dict[str, Any]) -> str:
     cpu = report["machine"]["cpu"]
     m = report["machine"]
     lines = [f"Machine: {cpu['model']}, flags {', '.join(cpu['flags'])}, cores {report['settings']['cores'] or cpu['usable_cores']}, "
-             f"{m['memory_gib']} GiB, clock {m.get('clock_ghz', '?')} GHz ({m.get('clock_source', '?')}); versions: "
+             f"{m['memory_gib']} GiB, clock {m.get('clock_ghz', '?')} GHz ({m.get('clock_source', '?')}); "
+             f"tick loops {m.get('tick_kernels', 'numpy')}; versions: "
              + ", ".join(f"{k} {v}" for k, v in report["versions"].items()), "",
              *(f"{note}.\n" for note in (isa_cap_note(cpu),) if note),
              "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]

@@ -22,12 +22,14 @@ Frame index F-1 is the current time, F-2 is 0.1 s earlier, and so on.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from .config import PLOPConfig
 from .errors import InputError
 from .frames import Detections
+from . import native
 from .geometry import box_points, relative_pose
 
 
@@ -49,6 +51,11 @@ class FrameCells:
 
     def __len__(self) -> int:
         return len(self.x)
+
+    @cached_property
+    def packed(self) -> np.ndarray:
+        """(M, 6) float64 rows x, y, n, lidar, cls, state: what the compiled binning reads, built once per frame."""
+        return np.column_stack([self.x, self.y, self.n, self.lidar, self.cls, self.state]).astype(np.float64)
 
 
 @dataclass
@@ -134,6 +141,8 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
     corners = box_points(box[ok]).reshape(-1, 2)  # (M*5, 2)
     det_cls = np.repeat(np.asarray(detections.cls, np.int64)[ok] + 1, 5)  # (M*5,)
     det_state = np.repeat(np.asarray(detections.state, np.int64)[ok] + 1, 5)
+    if native.kernels is not None:
+        return _cells_compiled(pts, corners, det_cls, det_state, stats, config)
 
     x0, y0, nx, ny = _capture_grid(config)
     c = config.bev_cell
@@ -164,6 +173,26 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
     w = n[occupied].astype(np.float64)
     cells = FrameCells(sx[occupied] / w, sy[occupied] / w, w, lid[occupied].astype(np.float64),
                        cls[occupied].astype(np.int8), st[occupied].astype(np.int8))
+    return cells, stats
+
+
+def _cells_compiled(pts: np.ndarray, corners: np.ndarray, det_cls: np.ndarray, det_state: np.ndarray,
+                    stats: SweepStats, config: PLOPConfig) -> tuple[FrameCells, SweepStats]:
+    """frame_cells's reduction in C (plop_runtime/_kernels.c): the same sums in the same order."""
+    x0, y0, nx, ny = _capture_grid(config)
+    points = np.ascontiguousarray(pts, np.float64)  # (P, 3 | 4), exact for float32 and integer sweeps
+    rows = np.empty((nx * ny, 6), np.float64)  # (G, 6) at most every capture cell
+    codes = np.empty((nx * ny, 2), np.int8)
+    counts = np.zeros(3, np.int64)
+    m = native.kernels.cells(points, points.shape[1], np.ascontiguousarray(corners, np.float64), det_cls, det_state,
+                             float(config.lidar_ground_z), x0, y0, float(config.bev_cell), nx, ny, rows, codes, counts)
+    stats.non_finite, stats.ground, stats.out_of_range = (int(v) for v in counts)
+    if m == 0:
+        return FrameCells.empty(), stats
+    packed = rows[:m].copy()  # (M, 6)
+    codes = codes[:m].copy()
+    cells = FrameCells(packed[:, 0], packed[:, 1], packed[:, 2], packed[:, 3], codes[:, 0], codes[:, 1])
+    cells.__dict__["packed"] = packed  # FrameCells.packed already built: the rows render_stack reads
     return cells, stats
 
 
@@ -221,6 +250,11 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     arithmetic in the same order as binning frame by frame (:func:`render_frame`): the result is
     bit-identical (``tests/runtime/test_bev.py`` checks it against the frame-by-frame form), at a
     fraction of the per-frame NumPy call overhead (about 20 calls per frame before).
+
+    The binning runs compiled (``plop_runtime/_kernels.c``, the same float64 operations cell by
+    cell: 0.18 ms at the paper preset where the NumPy form takes 0.57) where the package was built
+    with a C compiler, in NumPy otherwise (:data:`plop_runtime.native.TICK_KERNELS` says which).
+    Both give the same bits.
     """
     f = config.bev_frames
     if len(history) != f:
@@ -236,9 +270,6 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     parts = [(k, entry) for k, entry in enumerate(history) if entry is not None and len(entry[0])]
     if not parts:
         return out
-    size = nx * ny
-    counts = np.array([len(cells) for _, (cells, _) in parts])  # (P,) cells per kept frame
-    frame = np.repeat(np.arange(len(parts)), counts)  # (M,) which kept frame each cell is from
     # relative_pose for every kept frame at once: the same float64 operations, element by element.
     poses = np.array([pose for _, (_, pose) in parts], np.float64).reshape(-1, 3)  # (P, 3)
     xt, yt, at = (float(v) for v in current_pose)
@@ -246,6 +277,32 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     ct, st = np.cos(at), np.sin(at)
     dx, dy = poses[:, 0] - xt, poses[:, 1] - yt
     tx, ty = ct * dx + st * dy, -st * dx + ct * dy  # (P,)
+    if native.kernels is not None:
+        return _render_compiled(parts, c, s, tx, ty, config, out)
+    return _render_numpy(parts, c, s, tx, ty, config, out)
+
+
+def _render_compiled(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -> np.ndarray:
+    """render_stack's binning in C (plop_runtime/_kernels.c): the same arithmetic, cell by cell."""
+    nx, ny = config.bev_size
+    rows = np.concatenate([cells.packed for _, (cells, _) in parts])  # (M, 6) every kept frame's cells
+    starts = np.zeros(len(parts) + 1, np.int64)  # (P + 1,) frame p is rows starts[p]:starts[p + 1]
+    np.cumsum([len(cells) for _, (cells, _) in parts], out=starts[1:])
+    slots = np.array([k for k, _ in parts], np.int64)  # (P,)
+    occ = np.empty(len(rows), np.int64)  # (M,) at most one bin per cell
+    lid = np.empty(len(rows), np.float64)
+    bins = native.kernels.render(out, rows, starts, slots, c, s, tx, ty, nx, ny, config.bev_x_range[0],
+                             config.bev_y_range[0], config.bev_cell, occ, lid)
+    out.reshape(5, -1)[4, occ[:bins]] = np.log1p(lid[:bins])
+    return out
+
+
+def _render_numpy(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -> np.ndarray:
+    """render_stack's binning in NumPy (where the compiled kernel is not built)."""
+    nx, ny = config.bev_size
+    size = nx * ny
+    counts = np.array([len(cells) for _, (cells, _) in parts])  # (P,) cells per kept frame
+    frame = np.repeat(np.arange(len(parts)), counts)  # (M,) which kept frame each cell is from
     cx = np.concatenate([cells.x for _, (cells, _) in parts])  # (M,) all frames' cells, own ego frames
     cy = np.concatenate([cells.y for _, (cells, _) in parts])
     cf, sf = c[frame], s[frame]

@@ -13,6 +13,7 @@ import functools
 import cv2
 import numpy as np
 
+from . import native
 from .config import PLOPConfig
 from .errors import InputError
 
@@ -95,9 +96,15 @@ def normalise_image(resized: np.ndarray, config: PLOPConfig, out: np.ndarray | N
         raise InputError(f"out buffer must be float32 {(3, h, w)}, got {out.dtype} {out.shape}")
     # A uint8 pixel has 256 values: look each channel up in a table of the float32 results
     # (x * scale - bias, the same float32 operations as the elementwise form, so bit-identical),
-    # about 2x faster than the arithmetic over the image.
-    planes = cv2.split(np.ascontiguousarray(img))  # 3 x (H, W) uint8
-    for c, table in enumerate(_normalise_tables(tuple(config.image_mean), tuple(config.image_std))):
+    # about 2x faster than the arithmetic over the image; compiled, one pass over the HWC image
+    # with no split planes (0.05 ms at 224 x 400 where split + cv2.LUT take 0.15-0.3).
+    tables = _normalise_tables(tuple(config.image_mean), tuple(config.image_std))
+    img = np.ascontiguousarray(img)
+    if native.kernels is not None and out.flags.c_contiguous:
+        native.kernels.normalise(out, img, _stacked_tables(tuple(config.image_mean), tuple(config.image_std)))
+        return out
+    planes = cv2.split(img)  # 3 x (H, W) uint8
+    for c, table in enumerate(tables):
         if out[c].flags.c_contiguous:
             cv2.LUT(planes[c], table, dst=out[c])  # (H, W) float32, written in place
         else:  # OpenCV would write a new array rather than a strided view
@@ -116,6 +123,14 @@ def _normalise_tables(mean: tuple[float, ...], std: tuple[float, ...]) -> tuple[
     out = tuple(np.ascontiguousarray(t).reshape(1, 256) for t in tables)
     for t in out:
         t.setflags(write=False)  # shared by every call
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _stacked_tables(mean: tuple[float, ...], std: tuple[float, ...]) -> np.ndarray:
+    """The three tables of :func:`_normalise_tables` as one (3, 256) float32 array (the compiled lookup's)."""
+    out = np.ascontiguousarray(np.concatenate(_normalise_tables(mean, std)))
+    out.setflags(write=False)
     return out
 
 

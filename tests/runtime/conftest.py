@@ -7,3 +7,27 @@ from pathlib import Path
 HERE = str(Path(__file__).parent)
 if HERE not in sys.path:
     sys.path.insert(0, HERE)
+
+
+import os  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def tick_kernels(request, monkeypatch):
+    """Run a test with the compiled tick loops (plop_runtime/_kernels.c) and with their NumPy forms.
+
+    Without a built extension the "compiled" case is skipped, or fails where
+    PLOP_REQUIRE_COMPILED=1 (CI sets it, so a build that silently lost the extension is caught).
+    """
+    from plop_runtime import native
+
+    if request.param == "numpy":
+        monkeypatch.setattr(native, "kernels", None)
+    elif native.kernels is None:
+        if os.environ.get("PLOP_REQUIRE_COMPILED") == "1":
+            pytest.fail("plop_runtime._kernels is not built (PLOP_REQUIRE_COMPILED=1): reinstall the runtime "
+                        "with a C compiler (pip install -e ./runtime)")
+        pytest.skip("plop_runtime._kernels not built (no C compiler at install time)")
+    return request.param

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plop_runtime.bev import frame_cells, render_stack, transform_cells
+from plop_runtime.bev import FrameCells, frame_cells, render_stack, transform_cells
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import InputError
 from plop_runtime.frames import Detections
@@ -214,7 +214,7 @@ def _drive(seed: int, frames: int = 20, points: int = 4000, config=CFG):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_frame_cells_bit_identical_to_the_reference(seed):
+def test_frame_cells_bit_identical_to_the_reference(seed, tick_kernels):
     for pts, det, _ in _drive(seed, frames=3):
         for lidar in (pts, pts.astype(np.float64), pts[:, :3]):
             got, got_stats = frame_cells(lidar, det, CFG)
@@ -226,7 +226,7 @@ def test_frame_cells_bit_identical_to_the_reference(seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed):
+def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed, tick_kernels):
     drive = _drive(seed)
     history = [(frame_cells(p, d, CFG)[0], pose) for p, d, pose in drive]
     history[3] = None  # a missing frame
@@ -238,7 +238,29 @@ def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed):
     assert np.count_nonzero(got[2]) > 0 and np.count_nonzero(got[4]) > 100  # codes and lidar both exercised
 
 
-def test_stored_sample_bev_is_reproduced_bit_for_bit():
+def test_render_stack_edge_cells_bit_identical(tick_kernels):
+    """Cells on the grid's edges and outside it, weights of every size, a frame with no cell inside."""
+    rng = np.random.default_rng(7)
+    nx, ny = CFG.bev_size
+    edges = np.array([X0, X0 + nx - 1e-9, X0 + nx, X0 - 1e-12, 0.0, np.nextafter(X0 + nx, 0)])
+    history = []
+    for k in range(F):
+        m = 50 + 10 * k
+        x = np.concatenate([rng.choice(edges, 20), rng.uniform(X0 - 5, X0 + nx + 5, m)])
+        y = np.concatenate([rng.uniform(Y0, Y0 + ny, 20), rng.uniform(Y0 - 5, Y0 + ny + 5, m)])
+        n = rng.integers(1, 500, len(x)).astype(np.float64)
+        cells = FrameCells(x, y, n, np.floor(n * rng.uniform(0, 1, len(x))), rng.integers(0, 4, len(x)).astype(np.int8),
+                           rng.integers(0, 4, len(x)).astype(np.int8))
+        if k == 4:
+            cells = FrameCells(x + 1e4, y, n, n, cells.cls, cells.state)  # every cell far outside the grid
+        history.append((cells, np.array([0.7 * k, -0.1 * k, 0.02 * k])))
+    got = render_stack(history, history[-1][1], CFG)
+    ref = _reference_render_stack(history, history[-1][1], CFG)
+    assert got.tobytes() == ref.tobytes()
+    assert not got[:, 4].any() and got[4].any()
+
+
+def test_stored_sample_bev_is_reproduced_bit_for_bit(tick_kernels):
     """A fixed drive through the runtime's InputBuilder gives the stored digest of the BEV and image."""
     import hashlib
 

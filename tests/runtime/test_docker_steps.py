@@ -24,6 +24,7 @@ import shutil
 import subprocess
 import sys
 import tomllib
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -164,7 +165,7 @@ def _site_size(site: Path) -> int:
 def test_dockerfile_run_steps_in_a_fresh_venv(stages, tmp_path):
     src = tmp_path / "src"
     shutil.copytree(REPO / "runtime", src / "runtime",
-                    ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__", ".plop-cache"))
+                    ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__", ".plop-cache", "*.so"))
     wheels = tmp_path / "wheels"
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
@@ -173,13 +174,18 @@ def test_dockerfile_run_steps_in_a_fresh_venv(stages, tmp_path):
 
     def run(line: str, cwd: Path) -> None:
         clauses = [c.strip() for c in line.replace("/wheels", str(wheels)).split("&&")]
-        script = " && ".join(c for c in clauses if not c.startswith("useradd"))  # needs root, no effect on Python
+        # useradd and the system packages (apt: the image's C compiler; this machine has its own)
+        # need root and change nothing Python sees.
+        script = " && ".join(c for c in clauses if not c.startswith(("useradd", "apt-get", "rm -rf /var/lib/apt"))) or "true"
         done = subprocess.run(["bash", "-c", script], cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
         assert done.returncode == 0, f"RUN {script} failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}"
 
     for line in _steps(stages[0], "RUN"):
         run(line, src)
     assert sorted(p.name.split("-")[0] for p in wheels.iterdir()) == ["plop_runtime"]
+    wheel = next(wheels.iterdir())
+    assert any(n.startswith("plop_runtime/_kernels") and n.endswith(".so") for n in zipfile.ZipFile(wheel).namelist()), \
+        "the runtime wheel lacks its compiled tick loops (plop_runtime/_kernels.c did not build)"
     for line in _steps(stages[1], "RUN"):
         run(line, tmp_path)
     assert not wheels.exists()  # the RUN line removes them, as in the image

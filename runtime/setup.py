@@ -1,0 +1,13 @@
+"""The compiled tick loops, BEV binning and image normalisation (the rest of the package: pyproject.toml).
+
+``optional=True``: where no C compiler is available the package still installs and runs the NumPy
+forms (bit-identical, 0.4-0.5 ms a tick slower at the paper preset; ``plop_runtime.native.TICK_KERNELS``
+says which runs and ``plop-bench`` reports it).
+"""
+
+from setuptools import Extension, setup
+
+setup(ext_modules=[Extension(
+    "plop_runtime._kernels", ["plop_runtime/_kernels.c"], optional=True,
+    # No fused multiply-add, no fast-math: each product and sum rounds as NumPy's do.
+    extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=c11"])])
