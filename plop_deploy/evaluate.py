@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import DataError, InputError
-from plop_runtime.samples import check_sample_config
+from plop_runtime.samples import check_sample_config, config_sample_key
 
 from .checkpoint import load_checkpoint
 from .data.dataset import collate, model_inputs
@@ -53,7 +53,7 @@ def open_split(data_dir: str | Path, split: str, config: PLOPConfig) -> Dataset:
     """
     from .data.dataset import PLOPDataset
 
-    dataset = PLOPDataset(data_dir, split, config.image_size)
+    dataset = PLOPDataset(data_dir, split, config_sample_key(config))
     check_sample_config(dataset.config, config, data_dir)
     return dataset
 

@@ -14,5 +14,7 @@ mkdir -p "$PDATA"
 [ -d "$DATA/logs" ] || { echo "no drive logs in $DATA: run make all first (or plop-data synth --out $DATA ...)" >&2; exit 2; }
 [ -e "$PDATA/logs" ] || ln -s "$(cd "$DATA" && pwd)/logs" "$PDATA/logs"
 [ -f "$PDATA/dataset.json" ] || cp "$DATA/dataset.json" "$PDATA/dataset.json"
-echo "=== samples at 224x400 for the $PRESET preset (into $PDATA)"
-[ -d "$PDATA/samples/224x400" ] || "$BIN/plop-data" build --data "$PDATA" --config "$PRESET"
+# The preset's sample folder: "224x400", or "224x400-linear" for a preset that resizes bilinearly.
+KEY=$("$BIN/python" -c "import sys; from plop_runtime.config import PLOPConfig; from plop_runtime.samples import config_sample_key; print(config_sample_key(PLOPConfig.preset(sys.argv[1])))" "$PRESET")
+echo "=== samples $KEY for the $PRESET preset (into $PDATA)"
+[ -f "$PDATA/samples/$KEY/config.json" ] || "$BIN/plop-data" build --data "$PDATA" --config "$PRESET"

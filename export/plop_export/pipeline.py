@@ -21,7 +21,7 @@ from typing import Any, Iterator
 from plop_deploy.model import PLOP
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import CheckpointError, DataError, ExportError
-from plop_runtime.samples import check_sample_config
+from plop_runtime.samples import check_sample_config, config_sample_key
 
 from . import bundle as bundle_stage
 from . import onnx_export, quantize as quant_stage, tensorrt as trt_stage, verify
@@ -105,7 +105,7 @@ def open_samples(data: str | os.PathLike | SampleSource | None, split: str | tup
     errors = []
     for name in splits:
         try:
-            reader = SampleReader(data, name, image_size=config.image_size)
+            reader = SampleReader(data, name, image_size=config_sample_key(config))
         except DataError as exc:
             errors.append(str(exc))
             continue

@@ -24,7 +24,7 @@ from plop_runtime.errors import ConfigError, DataError, PlopError
 from plop_runtime.geometry import world_to_ego
 from plop_runtime.image import resize_labels
 from plop_runtime.logs import DriveLog, list_logs
-from plop_runtime.samples import SPLITS, SampleWriter, sample_key
+from plop_runtime.samples import SPLITS, SampleWriter, config_sample_key
 from plop_runtime.stream import InputBuilder
 from plop_runtime.tracks import TrackFrame, clean_detections, next_tick
 
@@ -160,7 +160,7 @@ def build_samples(dataset: str | Path, config: PLOPConfig | str, *, stride: int 
         logs[drive_log.scene] = drive_log
     scenes = sorted(logs)
     assignment = split_scenes(scenes, splits, seed)
-    key = sample_key(cfg.image_size)
+    key = config_sample_key(cfg)
 
     counts, nbytes = {}, 0
     bar = tqdm(total=len(scenes), desc=f"samples {key}", unit="scene", disable=not progress)

@@ -252,8 +252,10 @@ class PLOPConfig:
 # Every preset uses the constant-acceleration prior (accel_prior_steps = 2, issue 10: measured on the
 # main job's data; a config saved without the field keeps the constant-velocity prior).
 PRESETS: dict[str, PLOPConfig] = {
-    # Full-width VGG16 at 224x400 (16:9 like CAM_FRONT, both sides a multiple of 8).
-    "paper": PLOPConfig(name="paper", accel_prior_steps=2),
+    # Full-width VGG16 at 224x400 (16:9 like CAM_FRONT, both sides a multiple of 8). Bilinear for a
+    # last shrink step under 2x (issue 12): 0.2 ms a tick where OpenCV's general area path takes 1.1
+    # (640 x 360 -> 400 x 224); nuScenes' 1600 x 900 takes the same whole-number area step either way.
+    "paper": PLOPConfig(name="paper", accel_prior_steps=2, image_resize="linear"),
     # CPU-trainable in about ten minutes on two cores: same graph, narrow and a small image.
     "small": PLOPConfig(
         name="small",

@@ -34,10 +34,11 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from .config import PLOPConfig
 from .errors import DataError, PlopError
 from .logs import DriveLog, list_logs
 from .predictor import Predictor
-from .samples import SampleReader, sample_key
+from .samples import SampleReader, config_sample_key
 
 PREDICTIONS_FORMAT = "plop-predictions"
 PREDICTIONS_VERSION = 1
@@ -75,13 +76,14 @@ def split_scenes(data: Path, split: str | None) -> tuple[list[DriveLog], dict[st
     return logs, splits
 
 
-def sample_frames(data: Path, split: str, scenes: list[str], image_size: tuple[int, int]) -> dict[str, set[int]] | None:
+def sample_frames(data: Path, split: str, scenes: list[str], config: PLOPConfig) -> dict[str, set[int]] | None:
     """Scene -> frame indices the split's samples were made at, or None when no sample set is usable."""
     root = data / "samples"
     if not root.is_dir() or not scenes:
         return None
     keys = sorted(p.name for p in root.iterdir() if p.is_dir())
-    key = sample_key(image_size) if sample_key(image_size) in keys else (keys[0] if len(keys) == 1 else None)
+    own = config_sample_key(config)
+    key = own if own in keys else (keys[0] if len(keys) == 1 else None)
     if key is None:
         return None
     try:
@@ -114,7 +116,7 @@ def predict_dataset(bundle: str | Path, data: str | Path, split: str | None = "t
     data = Path(data)
     predictor = Predictor.from_bundle(bundle, engine=engine, threads=threads, **engine_options)
     logs, splits = split_scenes(data, split)
-    wanted = sample_frames(data, split, list(splits.get(split, [])), predictor.config.image_size) if split else None
+    wanted = sample_frames(data, split, list(splits.get(split, [])), predictor.config) if split else None
     predictions: list[dict[str, Any]] = []
     with predictor:
         for log in _progress(logs, f"predict {split or 'all'}", progress):

@@ -56,12 +56,22 @@ def check_sample_config(built: PLOPConfig, config: PLOPConfig, where: object) ->
                                   f"`plop-data build --config {config.name}` (or a config JSON with these fields)")
 
 
-def sample_key(image_size: tuple[int, int] | str) -> str:
-    """Folder name of a sample set: the image size as "HxW"."""
+def sample_key(image_size: tuple[int, int] | str, image_resize: str = "area") -> str:
+    """Folder name of a sample set: the image size as "HxW", with "-linear" for image_resize="linear".
+
+    The resize setting is in the name so that models of one image size trained with either setting
+    (the edge preset's "area", the paper preset's "linear") keep their samples side by side; "area"
+    sets keep the plain "HxW" they always had.
+    """
     if isinstance(image_size, str):
         return image_size
     h, w = image_size
-    return f"{int(h)}x{int(w)}"
+    return f"{int(h)}x{int(w)}" + ("" if image_resize == "area" else f"-{image_resize}")
+
+
+def config_sample_key(config: PLOPConfig) -> str:
+    """The sample folder name for ``config`` (its image size and resize setting)."""
+    return sample_key(config.image_size, config.image_resize)
 
 
 def sample_fields(config: PLOPConfig) -> dict[str, tuple[str, tuple[int, ...]]]:
@@ -113,7 +123,7 @@ class SampleWriter:
             raise DataError(f"unknown split {split!r}; expected one of {SPLITS}")
         if shard_size < 1:
             raise ConfigError(f"shard_size must be >= 1, got {shard_size}")
-        self.root = samples_root(dataset, config.image_size)
+        self.root = samples_root(dataset, config_sample_key(config))
         self.final = self.root / split
         self.folder = self.root / f"{split}.partial"
         if self.folder.exists():

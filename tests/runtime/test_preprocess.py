@@ -52,7 +52,10 @@ def test_camera_sized_frame_is_close_to_plain_area_resize():
 
 
 def test_resize_setting_area_is_the_default_and_linear_is_bilinear_below_2x():
-    assert PLOPConfig().image_resize == "area" and PLOPConfig.preset("paper").image_resize == "area"
+    # The dataclass default reads every config saved before the setting as "area"; the paper preset
+    # (new VGG16 models) resizes bilinearly, the presets with published checkpoints keep "area".
+    assert PLOPConfig().image_resize == "area" and PLOPConfig.preset("paper").image_resize == "linear"
+    assert {PLOPConfig.preset(n).image_resize for n in ("small", "edge", "tiny")} == {"area"}
     old = PLOPConfig.preset("tiny").to_dict()
     del old["image_resize"]  # configs saved before the setting existed (checkpoints, bundles, samples)
     assert PLOPConfig.from_dict(old).image_resize == "area"
@@ -76,6 +79,21 @@ def test_samples_built_with_another_resize_are_refused():
     check_sample_config(CFG, CFG, "samples")
     with pytest.raises(SampleMismatchError, match=r"image_resize: samples 'area', model 'linear'"):
         check_sample_config(CFG, CFG.replace(image_resize="linear"), "samples")
+
+
+def test_sample_sets_of_one_size_and_both_resize_settings_sit_side_by_side(tmp_path):
+    from plop_runtime.samples import config_sample_key, sample_key
+
+    linear = CFG.replace(image_resize="linear")
+    assert config_sample_key(CFG) == sample_key(CFG.image_size) == "64x112"  # "area" sets keep their old name
+    assert config_sample_key(linear) == "64x112-linear"
+    for cfg in (CFG, linear):
+        with SampleWriter(tmp_path, "train", cfg) as writer:
+            writer.add(fake_sample(cfg, 1))
+    assert SampleReader(tmp_path, "train", config_sample_key(linear)).config.image_resize == "linear"
+    assert SampleReader(tmp_path, "train", config_sample_key(CFG)).config.image_resize == "area"
+    with pytest.raises(DataError, match="need exactly one sample set"):
+        SampleReader(tmp_path, "train")
 
 def test_bgr_input_is_converted():
     img = np.zeros((40, 40, 3), np.uint8)
@@ -108,7 +126,7 @@ def _reference_normalise(img, config, out=None):
 
 
 @pytest.mark.parametrize("mean, std", [(None, None), ((0.1, 0.9, 0.33), (0.01, 2.0, 0.7))])
-def test_normalise_tables_bit_identical_to_the_arithmetic(mean, std):
+def test_normalise_tables_bit_identical_to_the_arithmetic(mean, std, tick_kernels):
     cfg = SMALL if mean is None else SMALL.replace(image_mean=mean, image_std=std)
     img = np.concatenate([np.arange(256, dtype=np.uint8).reshape(8, 32), RNG.integers(0, 256, (24, 32), dtype=np.uint8)])
     img = np.stack([img, img[::-1], img.T], axis=-1)  # (32, 32, 3): every value in every channel
