@@ -9,5 +9,6 @@ from setuptools import Extension, setup
 
 setup(ext_modules=[Extension(
     "plop_runtime._kernels", ["plop_runtime/_kernels.c"], optional=True,
-    # No fused multiply-add, no fast-math: each product and sum rounds as NumPy's do.
-    extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math", "-std=c11"])])
+    # No fused multiply-add, no fast-math: each product and sum rounds as NumPy's do (-O3's
+    # vectorisation keeps IEEE results per element and never reorders a sum without fast-math).
+    extra_compile_args=["-O3", "-ffp-contract=off", "-fno-fast-math", "-std=c11"])])

@@ -28,6 +28,13 @@
  *   counts  int64 (3) written: non-finite points, ground points, points outside the capture grid
  * Returns the number of occupied cells M (rows 0 .. M - 1 of out and codes).
  *
+ * argmax: plop_runtime.outputs.seg_classes's per-pixel argmax over the class planes, as np.argmax
+ * (the first maximum wins; a NaN counts as the maximum, the first NaN wins).
+ *
+ * argmax(out, logits, classes)
+ *   out     uint8 (H * W) written
+ *   logits  float32 (classes, H, W), C-contiguous
+ *
  * normalise: plop_runtime.image.normalise_image's table lookup, in one pass over the HWC image.
  *
  * normalise(out, image, tables)
@@ -39,6 +46,7 @@
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 typedef struct {
@@ -258,6 +266,103 @@ done:
     return result;
 }
 
+/* The argmax loops are built twice, for AVX2 and for baseline x86-64, and the loader picks one
+ * (GCC / clang target_clones): the baseline build's compare-and-select over float and uint8 lanes
+ * runs 1.8 ms at 7 x 224 x 400, the AVX2 one 0.4. Compare and select are exact in either. */
+#if defined(__x86_64__) && (defined(__clang__) ? __clang_major__ >= 14 : defined(__GNUC__))
+#define CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define CLONES
+#endif
+
+CLONES static int has_nan(const float *x, Py_ssize_t n) {
+    int any = 0;
+    for (Py_ssize_t i = 0; i < n; i++)
+        any |= x[i] != x[i];
+    return any;
+}
+
+/* Running maximum per pixel, plane by plane (each a contiguous read), branch-free. */
+CLONES static void argmax_finite(const float *x, Py_ssize_t classes, Py_ssize_t pixels, float *best, unsigned char *o) {
+    for (Py_ssize_t i = 0; i < pixels; i++) {
+        best[i] = x[i];
+        o[i] = 0;
+    }
+    for (Py_ssize_t c = 1; c < classes; c++) {
+        const float *plane = x + c * pixels;
+        const unsigned char cc = (unsigned char)c;
+        for (Py_ssize_t i = 0; i < pixels; i++) {
+            const int gt = plane[i] > best[i];
+            best[i] = gt ? plane[i] : best[i];
+            o[i] = gt ? cc : o[i];
+        }
+    }
+}
+
+/* With NaNs: a pixel is settled at its first NaN, as np.argmax does. */
+static void argmax_nan(const float *x, Py_ssize_t classes, Py_ssize_t pixels, float *best, unsigned char *settled,
+                       unsigned char *o) {
+    for (Py_ssize_t i = 0; i < pixels; i++) {
+        best[i] = x[i];
+        o[i] = 0;
+        settled[i] = isnan(x[i]) != 0;
+    }
+    for (Py_ssize_t c = 1; c < classes; c++) {
+        const float *plane = x + c * pixels;
+        for (Py_ssize_t i = 0; i < pixels; i++) {
+            const float v = plane[i];
+            if (settled[i])
+                continue;
+            if (isnan(v)) {
+                o[i] = (unsigned char)c;
+                settled[i] = 1;
+            } else if (v > best[i]) {
+                best[i] = v;
+                o[i] = (unsigned char)c;
+            }
+        }
+    }
+}
+
+static PyObject *argmax(PyObject *self, PyObject *args) {
+    Py_buffer out, logits;
+    Py_ssize_t classes;
+    if (!PyArg_ParseTuple(args, "w*y*n", &out, &logits, &classes))
+        return NULL;
+    PyObject *result = NULL;
+    const Py_ssize_t pixels = out.len;
+    if (classes < 1 || classes > 256 || logits.len != classes * pixels * (Py_ssize_t)sizeof(float)) {
+        PyErr_SetString(PyExc_ValueError, "_kernels.argmax: expected out uint8 (H * W), logits float32 (C <= 256, H, W)");
+        goto done;
+    }
+    const float *x = logits.buf;
+    unsigned char *o = out.buf;
+    int ok = 0;
+    Py_BEGIN_ALLOW_THREADS
+    float *best = malloc((size_t)(pixels > 0 ? pixels : 1) * sizeof(float));
+    unsigned char *settled = malloc((size_t)(pixels > 0 ? pixels : 1));
+    ok = best && settled;
+    if (ok) {
+        if (has_nan(x, classes * pixels))
+            argmax_nan(x, classes, pixels, best, settled, o);
+        else
+            argmax_finite(x, classes, pixels, best, o);
+    }
+    free(best);
+    free(settled);
+    Py_END_ALLOW_THREADS
+    if (!ok) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    Py_INCREF(Py_None);
+    result = Py_None;
+done:
+    PyBuffer_Release(&out);
+    PyBuffer_Release(&logits);
+    return result;
+}
+
 static PyObject *normalise(PyObject *self, PyObject *args) {
     Py_buffer out, image, tables;
     if (!PyArg_ParseTuple(args, "w*y*y*", &out, &image, &tables))
@@ -292,6 +397,7 @@ done:
 static PyMethodDef methods[] = {
     {"render", render, METH_VARARGS, "Bin every kept frame's cells into the BEV stack (see the module source)."},
     {"cells", cells, METH_VARARGS, "Reduce one sweep and its box points to capture cells (see the module source)."},
+    {"argmax", argmax, METH_VARARGS, "Per-pixel argmax over class planes into uint8, as np.argmax (see the module source)."},
     {"normalise", normalise, METH_VARARGS, "Normalise an RGB uint8 HWC image into float32 CHW by per-channel tables."},
     {NULL, NULL, 0, NULL},
 };

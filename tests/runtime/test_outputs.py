@@ -124,6 +124,27 @@ def test_seg_classes():
     assert seg_classes(logits, out) is out
 
 
+def test_seg_classes_is_numpy_argmax_with_ties_nans_and_infinities(tick_kernels):
+    rng = np.random.default_rng(3)
+    logits = rng.integers(-2, 3, (7, 33, 45)).astype(np.float32)  # many ties: the first maximum wins
+    logits[rng.integers(0, 7, 40), rng.integers(0, 33, 40), rng.integers(0, 45, 40)] = np.nan
+    logits[:, 0, 0] = [1, np.nan, 5, np.nan, 0, 0, 0]  # the first NaN wins, whatever follows
+    logits[:, 0, 1] = -np.inf
+    logits[3, 0, 2] = np.inf
+    want = np.argmax(logits, axis=0).astype(np.uint8)
+    got = seg_classes(logits)
+    assert got.dtype == np.uint8 and got.shape == (33, 45) and np.array_equal(got, want)
+    assert got[0, 0] == 1 and got[0, 1] == 0 and got[0, 2] == 3
+    strided = np.ascontiguousarray(np.moveaxis(logits, 0, 2)).transpose(2, 0, 1)  # not C-contiguous
+    assert np.array_equal(seg_classes(strided), want)
+    buf = np.zeros((33, 45), np.uint8)
+    assert seg_classes(logits, buf) is buf and np.array_equal(buf, want)
+    assert np.array_equal(seg_classes(logits.astype(np.float64)), want)
+    finite = rng.integers(-3, 4, (7, 224, 400)).astype(np.float32)  # no NaN: the vectorised path, ties everywhere
+    finite[5, 100, 100] = np.inf
+    assert np.array_equal(seg_classes(finite), np.argmax(finite, axis=0).astype(np.uint8))
+
+
 def test_health_report_from_degradations():
     d = Degradations(points_in=100, points_non_finite=3, points_ground=20, neighbours_dropped=2, warmup=True)
     h = HealthReport.build(d, preprocess_ms=2.0, engine_ms=30.0, postprocess_ms=0.5, total_ms=32.5, deadline_ms=100.0)
