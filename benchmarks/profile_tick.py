@@ -1,12 +1,12 @@
 """Where a tick's pre- and post-processing go, each step against the form it replaced.
 
-    python benchmarks/profile_tick.py [--data DIR] [--config paper] [--reps 60]
+    python benchmarks/profile_tick.py [--data DIR] [--config paper] [--reps 60] [--gaps 5,18,90]
 
 On real frames (a drive log, or the procedural drive without --data), in one process with the
 implementations interleaved (same load for both): the newest sweep reduced to cells
 (``frame_cells``), the 20-frame re-binning (``render_stack``), the camera resize (both
 ``image_resize`` settings) and normalise, a whole ``InputBuilder.push + build`` (each resize
-setting), and the post-processing (output checks, ranking and sampling of
+setting, back to back and after idle gaps), and the post-processing (output checks, ranking and sampling of
 the ego and 10 neighbours on engine-shaped outputs). "NumPy form" rows run what an install
 without a C compiler runs (``plop_runtime.native``). The previous implementations are the
 references kept in ``tests/runtime/test_bev.py`` and ``test_preprocess.py`` (which prove the
@@ -27,9 +27,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _time(fn, reps: int) -> tuple[float, float]:
+def _time(fn, reps: int, gap_s: float = 0.0) -> tuple[float, float]:
+    """Median and minimum ms of ``fn``; with ``gap_s``, each call follows an idle (untimed) sleep."""
     t = []
     for _ in range(reps):
+        if gap_s:
+            time.sleep(gap_s)
         t0 = time.perf_counter()
         fn()
         t.append(time.perf_counter() - t0)
@@ -53,6 +56,8 @@ def main() -> None:
     p.add_argument("--data", default=None)
     p.add_argument("--config", default="paper")
     p.add_argument("--reps", type=int, default=60)
+    p.add_argument("--gaps", default="5,18,90", help="ms of idle time before each tick for the 'after a gap' rows "
+                                                     "(an engine call takes 15-25 ms; a 10 Hz loop waits about 90)")
     args = p.parse_args()
     sys.path.insert(0, str(ROOT / "tests" / "runtime"))
     from test_bev import _reference_frame_cells, _reference_render_stack
@@ -120,6 +125,11 @@ def main() -> None:
         with numpy_forms():
             rows.append((f"InputBuilder.push + build, image_resize='{name}', NumPy forms",
                          _time(push_build(config), min(args.reps, 200))))
+    # Back to back, each tick finds the last one's code and data in cache; in a real loop an engine
+    # call or the wait for the next frame comes between, and the tick starts colder.
+    for gap in (float(g) for g in args.gaps.split(",") if g.strip()):
+        rows.append((f"InputBuilder.push + build, image_resize='linear', after an idle {gap:g} ms gap",
+                     _time(push_build(linear), min(args.reps, 100), gap / 1e3)))
     rng = np.random.default_rng(0)
     k, d, t, n = cfg.num_modes, cfg.degree, cfg.horizon, cfg.max_neighbours
     logits = rng.normal(size=(1 + n, k))

@@ -115,7 +115,9 @@ class OpenVinoRunner(Runner):
 
     def infer_impl(self, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         try:
-            result = self.request.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()})
+            # share_inputs: OpenVINO reads the feeds where they are for this synchronous call instead of
+            # copying them into its own tensors first (2 MB at the paper preset; 0.1 ms a call measured).
+            result = self.request.infer({k: np.ascontiguousarray(v) for k, v in feeds.items()}, share_inputs=True)
             # The request reuses its output tensors: copy out, the caller keeps these.
             return {name: np.array(result[port], copy=True) for name, port in self._outputs}
         except Exception as exc:
