@@ -6,6 +6,8 @@ Layout under a dataset directory::
     samples/<H>x<W>/<split>/shard_00000/<field>.npy
     samples/<H>x<W>/<split>/shard_00000/shard.json  {"count": S, "fields": [...], "dtypes": {...}, "shapes": {...}}
 
+(``<H>x<W>-linear`` for a config with ``image_resize="linear"``: :func:`config_sample_key`.)
+
 Fields per sample (S samples per shard, at most :data:`SHARD_SIZE`), see :func:`sample_fields`:
 image uint8 (H, W, 3) RGB as :func:`plop_runtime.image.resize_image` returns it; bev float32
 (5, F, X, Y); ego_past float32 (P, 2); command int64; nbr_past float32 (N, Pn, 2); nbr_mask
