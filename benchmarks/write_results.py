@@ -150,6 +150,29 @@ def recipes_table(recipes: dict) -> str:
     return markdown(recipes)
 
 
+# oneDNN ISA caps (ONEDNN_MAX_CPU_ISA names) -> the CPUs whose kernels a capped run stands for.
+CAP_CPUS = {
+    "AVX512_CORE_BF16": "a CPU with AVX-512 VNNI and BF16 but no AMX, such as an AMD EPYC (Zen 4)",
+    "AVX512_CORE_VNNI": "a CPU with AVX-512 VNNI but no BF16 or AMX, such as an Intel Xeon of the Cascade Lake or Ice Lake generation",
+    "AVX512_CORE": "a CPU with AVX-512 but no VNNI, such as an Intel Xeon of the Skylake generation",
+    "AVX2_VNNI": "a CPU with AVX2 and AVX-VNNI but no AVX-512, such as an Intel Core of the Alder Lake generation",
+    "AVX2": "a CPU with AVX2 only, such as an AMD EPYC of the Zen 2 or Zen 3 generation",
+}
+
+
+def cap_description(cap: str) -> str:
+    """Which CPUs a run with oneDNN capped to ``cap`` stands for."""
+    return CAP_CPUS.get(str(cap).upper(), f"a CPU whose best ISA is {cap}")
+
+
+def cap_calibration(cap: str) -> str:
+    """What is known of the proxy's bias for ``cap`` (appended to a sentence)."""
+    if str(cap).upper() == "AVX512_CORE_BF16":
+        return ("; Zen 4 also issues 512-bit operations on 256-bit units (the earlier EPYC measured VGG16 no-seg "
+                "INT8 at 10.9-13.6 FPS end to end)")
+    return ""
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("report")
@@ -227,10 +250,9 @@ def main() -> None:
                  f"Measured {capped['created']}: the no-seg INT8 bundle and the torch peers in a run of their own with "
                  f"`plop-bench --max-isa {cap}` "
                  "(ONEDNN_MAX_CPU_ISA and OV_CPU_MAX_ISA, set before any engine loads): OpenVINO and torch then run the "
-                 "kernels of a CPU with AVX-512 VNNI and BF16 but no AMX, such as an AMD EPYC (Zen 4); ONNX Runtime "
-                 "(MLAS) is not capped and runs the VNNI kernels it runs anyway. A proxy, not such a CPU: Zen 4 "
-                 "issues 512-bit operations on 256-bit units and its clocks differ (the earlier EPYC measured VGG16 "
-                 "no-seg INT8 at 10.9-13.6 FPS end to end). Raw report: `benchmarks/results_noamx.json`.", "",
+                 f"kernels of {cap_description(cap)}; ONNX Runtime (MLAS) is not capped and runs the kernels of "
+                 "the real CPU. A proxy, not such a CPU: its cores, caches and clocks are this one's"
+                 f"{cap_calibration(cap)}. Raw report: `benchmarks/results_noamx.json`.", "",
                  capped_targets_table(capped), "", format_markdown(capped), "", kernels_table(capped), ""]
     Path(args.out).write_text("\n".join(text))
 

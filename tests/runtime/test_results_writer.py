@@ -46,3 +46,11 @@ def test_capped_targets_take_the_fastest_engine_and_the_same_run_ratio():
     roof, peer = w.capped_targets_table(report).splitlines()[2:4]
     assert roof.endswith("| no |") and peer.endswith("| no |")
     assert "not measured" in w.capped_targets_table({"results": [_case("torch-compile-bf16", 5.0)]})
+
+
+def test_capped_section_names_the_cpus_of_its_own_cap():
+    w = _writer()
+    assert "Zen 4" in w.cap_description("AVX512_CORE_BF16") and "Zen 4" in w.cap_calibration("avx512_core_bf16")
+    assert "AVX2 only" in w.cap_description("AVX2") and w.cap_calibration("AVX2") == ""
+    assert "AVX-512" not in w.cap_description("AVX2_VNNI").split("but")[0]
+    assert w.cap_description("SSE41") == "a CPU whose best ISA is SSE41"
