@@ -199,8 +199,8 @@ def main() -> None:
         "`benchmarks/fps.png`). Where the time goes and what was tried: `benchmarks/PROFILE.md`.",
         "",
         f"Machine: {cpu['model']}, {cpu['logical_cpus']} logical CPUs, flags: {', '.join(cpu['flags']) or 'none'}; "
-        f"clock {m.get('clock_ghz')} GHz ({m.get('clock_source')}); the tick's BEV binning and image "
-        f"normalisation ran {m.get('tick_kernels', 'numpy')} (`plop_runtime.native`). "
+        f"clock {m.get('clock_ghz')} GHz ({m.get('clock_source')}); the tick's BEV binning, image "
+        f"normalisation and class map ran {m.get('tick_kernels', 'numpy')} (`plop_runtime.native`). "
         f"Settings: {s['threads']} threads pinned to cores {s['cores']}, warm-up {s['warmup']} s, "
         f"{s['duration']} s measured per case and mode in {s.get('repeats', 1)} alternating windows "
         f"(end to end, engine only, end to end, ...; FPS = median of the windows, spread = min-max), "

@@ -1,4 +1,4 @@
-"""The compiled tick loops, BEV binning and image normalisation (the rest of the package: pyproject.toml).
+"""The compiled tick loops: BEV cells and binning, normalisation, class map (the rest: pyproject.toml).
 
 ``optional=True``: where no C compiler is available the package still installs and runs the NumPy
 forms (bit-identical, 0.4-0.5 ms a tick slower at the paper preset; ``plop_runtime.native.TICK_KERNELS``

@@ -1,4 +1,4 @@
-/* The tick's two hot loops, compiled, each bit-identical to the NumPy form it replaces:
+/* The tick's four hot loops, compiled, each bit-identical to the NumPy form it replaces:
  *
  * render: plop_runtime.bev.render_stack's binning, cell by cell.
  *
@@ -55,9 +55,9 @@ typedef struct {
     Py_ssize_t local;
 } Bin;
 
-static int need(Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, const char *name) {
+static int need(const char *func, Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, const char *name) {
     if (b->len != items * itemsize) {
-        PyErr_Format(PyExc_ValueError, "_kernels.render: %s has %zd bytes, expected %zd", name, b->len,
+        PyErr_Format(PyExc_ValueError, "_kernels.%s: %s has %zd bytes, expected %zd", func, name, b->len,
                      items * itemsize);
         return 0;
     }
@@ -83,10 +83,11 @@ static PyObject *render(PyObject *self, PyObject *args) {
         goto done;
     }
     const Py_ssize_t frames = out.len / (Py_ssize_t)(5 * size * sizeof(float));
-    if (!need(&cells, m, 6 * sizeof(double), "cells") || !need(&starts, p_count + 1, sizeof(int64_t), "starts") ||
-        !need(&cs, p_count, sizeof(double), "cos") || !need(&sn, p_count, sizeof(double), "sin") ||
-        !need(&tx, p_count, sizeof(double), "tx") || !need(&ty, p_count, sizeof(double), "ty") ||
-        !need(&occ, m, sizeof(int64_t), "occ") || !need(&lid, m, sizeof(double), "lid"))
+    const char *fn = "render";
+    if (!need(fn, &cells, m, 6 * sizeof(double), "cells") || !need(fn, &starts, p_count + 1, sizeof(int64_t), "starts") ||
+        !need(fn, &cs, p_count, sizeof(double), "cos") || !need(fn, &sn, p_count, sizeof(double), "sin") ||
+        !need(fn, &tx, p_count, sizeof(double), "tx") || !need(fn, &ty, p_count, sizeof(double), "ty") ||
+        !need(fn, &occ, m, sizeof(int64_t), "occ") || !need(fn, &lid, m, sizeof(double), "lid"))
         goto done;
     const int64_t *st = starts.buf, *sl = slots.buf;
     for (Py_ssize_t p = 0; p < p_count; p++) {
@@ -183,9 +184,10 @@ static PyObject *cells(PyObject *self, PyObject *args) {
         goto done;
     }
     const Py_ssize_t p_count = points.len / (Py_ssize_t)(ncols * sizeof(double));
-    if (!need(&corners, k_count, 2 * sizeof(double), "corners") || !need(&cls, k_count, sizeof(int64_t), "cls") ||
-        !need(&state, k_count, sizeof(int64_t), "state") || !need(&out, size, 6 * sizeof(double), "out") ||
-        !need(&codes, size, 2, "codes") || !need(&counts, 3, sizeof(int64_t), "counts"))
+    const char *fn = "cells";
+    if (!need(fn, &corners, k_count, 2 * sizeof(double), "corners") || !need(fn, &cls, k_count, sizeof(int64_t), "cls") ||
+        !need(fn, &state, k_count, sizeof(int64_t), "state") || !need(fn, &out, size, 6 * sizeof(double), "out") ||
+        !need(fn, &codes, size, 2, "codes") || !need(fn, &counts, 3, sizeof(int64_t), "counts"))
         goto done;
     /* Dense accumulators over the capture grid (a few thousand cells): sums of x, y, the lidar
      * count, then the point count and the two codes. */

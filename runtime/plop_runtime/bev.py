@@ -26,10 +26,10 @@ from functools import cached_property
 
 import numpy as np
 
+from . import native
 from .config import PLOPConfig
 from .errors import InputError
 from .frames import Detections
-from . import native
 from .geometry import box_points, relative_pose
 
 
@@ -292,7 +292,7 @@ def _render_compiled(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -
     occ = np.empty(len(rows), np.int64)  # (M,) at most one bin per cell
     lid = np.empty(len(rows), np.float64)
     bins = native.kernels.render(out, rows, starts, slots, c, s, tx, ty, nx, ny, config.bev_x_range[0],
-                             config.bev_y_range[0], config.bev_cell, occ, lid)
+                                 config.bev_y_range[0], config.bev_cell, occ, lid)
     out.reshape(5, -1)[4, occ[:bins]] = np.log1p(lid[:bins])
     return out
 

@@ -97,14 +97,14 @@ def normalise_image(resized: np.ndarray, config: PLOPConfig, out: np.ndarray | N
     # A uint8 pixel has 256 values: look each channel up in a table of the float32 results
     # (x * scale - bias, the same float32 operations as the elementwise form, so bit-identical),
     # about 2x faster than the arithmetic over the image; compiled, one pass over the HWC image
-    # with no split planes (0.05 ms at 224 x 400 where split + cv2.LUT take 0.15-0.3).
-    tables = _normalise_tables(tuple(config.image_mean), tuple(config.image_std))
+    # with no split planes (0.09 ms at 224 x 400 where split + cv2.LUT take 0.15).
+    mean, std = tuple(config.image_mean), tuple(config.image_std)
     img = np.ascontiguousarray(img)
     if native.kernels is not None and out.flags.c_contiguous:
-        native.kernels.normalise(out, img, _stacked_tables(tuple(config.image_mean), tuple(config.image_std)))
+        native.kernels.normalise(out, img, _stacked_tables(mean, std))
         return out
     planes = cv2.split(img)  # 3 x (H, W) uint8
-    for c, table in enumerate(tables):
+    for c, table in enumerate(_normalise_tables(mean, std)):
         if out[c].flags.c_contiguous:
             cv2.LUT(planes[c], table, dst=out[c])  # (H, W) float32, written in place
         else:  # OpenCV would write a new array rather than a strided view

@@ -1,8 +1,8 @@
 """The runtime's compiled tick loops (``plop_runtime/_kernels.c``), where the package was built with them.
 
 ``kernels`` is the extension module, or None where it was not built (no C compiler at install time:
-``runtime/setup.py`` makes it optional); the BEV binning and the image normalisation then run their
-NumPy forms, which give the same bits. ``TICK_KERNELS`` says which ("compiled" or "numpy") for
+``runtime/setup.py`` makes it optional); the sweep's capture cells, the BEV re-binning, the image
+normalisation and the class map's argmax then run their NumPy forms, which give the same bits. ``TICK_KERNELS`` says which ("compiled" or "numpy") for
 reports; tests set ``kernels = None`` to run the NumPy forms.
 """
 
