@@ -21,6 +21,7 @@ Frame index F-1 is the current time, F-2 is 0.1 s earlier, and so on.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -31,6 +32,9 @@ from .config import PLOPConfig
 from .errors import InputError
 from .frames import Detections
 from .geometry import box_points, relative_pose
+
+# Whole lidar counts per bin whose log1p the compiled binning looks up (16 kB); larger ones go to np.log1p.
+LOG1P_TABLE = 4096
 
 
 @dataclass(frozen=True)
@@ -125,6 +129,15 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
     """
     pts = _checked_sweep(lidar)
     stats = SweepStats(points_in=len(pts))
+    box = np.asarray(detections.box, np.float64).reshape(-1, 5)
+    ok = valid_boxes(box)
+    stats.detections_invalid = int(len(box) - ok.sum())
+    corners = box_points(box[ok]).reshape(-1, 2)  # (M*5, 2)
+    det_cls = np.repeat(np.asarray(detections.cls, np.int64)[ok] + 1, 5)  # (M*5,)
+    det_state = np.repeat(np.asarray(detections.state, np.int64)[ok] + 1, 5)
+    if native.kernels is not None:  # the compiled loop counts the drops itself
+        return _cells_compiled(pts, corners, det_cls, det_state, stats, config)
+
     # Columns as float64 (exact for float32 input), one mask for every drop reason, one compress:
     # the same points in the same order, and the same float64 arithmetic, as filtering step by step.
     x, y, z = (np.asarray(pts[:, i], np.float64) for i in range(3))  # (M,) each
@@ -134,16 +147,6 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
     above = finite & (z >= config.lidar_ground_z)
     n_above = int(above.sum())
     stats.ground = n_finite - n_above
-
-    box = np.asarray(detections.box, np.float64).reshape(-1, 5)
-    ok = valid_boxes(box)
-    stats.detections_invalid = int(len(box) - ok.sum())
-    corners = box_points(box[ok]).reshape(-1, 2)  # (M*5, 2)
-    det_cls = np.repeat(np.asarray(detections.cls, np.int64)[ok] + 1, 5)  # (M*5,)
-    det_state = np.repeat(np.asarray(detections.state, np.int64)[ok] + 1, 5)
-    if native.kernels is not None:
-        return _cells_compiled(pts, corners, det_cls, det_state, stats, config)
-
     x0, y0, nx, ny = _capture_grid(config)
     c = config.bev_cell
     # A dense bincount over the capture grid (a few thousand cells) is linear in the points,
@@ -261,13 +264,13 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
         raise InputError(f"BEV history needs {f} entries (oldest first), got {len(history)}")
     nx, ny = config.bev_size
     if out is None:
-        out = np.zeros((5, f, nx, ny), np.float32)
-    else:
-        if out.shape != (5, f, nx, ny) or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise InputError(f"BEV out buffer must be C-contiguous float32 {(5, f, nx, ny)}, got {out.dtype} {out.shape}")
-        out.fill(0.0)
+        out = np.empty((5, f, nx, ny), np.float32)
+    elif out.shape != (5, f, nx, ny) or out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise InputError(f"BEV out buffer must be C-contiguous float32 {(5, f, nx, ny)}, got {out.dtype} {out.shape}")
     current_pose = np.asarray(current_pose, np.float64)
     parts = [(k, entry) for k, entry in enumerate(history) if entry is not None and len(entry[0])]
+    if not parts or native.kernels is None:  # the compiled binning zeroes each frame's block itself
+        out.fill(0.0)
     if not parts:
         return out
     # relative_pose for every kept frame at once: the same float64 operations, element by element.
@@ -291,10 +294,19 @@ def _render_compiled(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -
     slots = np.array([k for k, _ in parts], np.int64)  # (P,)
     occ = np.empty(len(rows), np.int64)  # (M,) at most one bin per cell
     lid = np.empty(len(rows), np.float64)
-    bins = native.kernels.render(out, rows, starts, slots, c, s, tx, ty, nx, ny, config.bev_x_range[0],
-                                 config.bev_y_range[0], config.bev_cell, occ, lid)
-    out.reshape(5, -1)[4, occ[:bins]] = np.log1p(lid[:bins])
+    rest = native.kernels.render(out, rows, starts, slots, c, s, tx, ty, nx, ny, config.bev_x_range[0],
+                                 config.bev_y_range[0], config.bev_cell, _log1p_table(), occ, lid)
+    if rest:  # lidar counts beyond the table (thousands of points in one bin)
+        out.reshape(5, -1)[4, occ[:rest]] = np.log1p(lid[:rest])
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def _log1p_table() -> np.ndarray:
+    """(LOG1P_TABLE,) float32: NumPy's log1p of each whole lidar count as plane 4 stores it (the compiled binning's)."""
+    table = np.log1p(np.arange(LOG1P_TABLE, dtype=np.float64)).astype(np.float32)
+    table.setflags(write=False)
+    return table
 
 
 def _render_numpy(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -> np.ndarray:

@@ -45,7 +45,11 @@ def check_outputs(coef: np.ndarray, sigma: np.ndarray, pi: np.ndarray) -> tuple[
     SIMD reductions, and per-agent detail is computed only when one fails.
     """
     a = pi.shape[0]
-    if a:  # the fast path, every tick: ufunc reductions straight, no Python-level wrappers
+    if a and _compiled(coef, sigma, pi) and pi.ndim == 2 and pi.shape[1]:
+        # The fast path compiled: one pass, the same decision as the reductions below (same sums).
+        if native.kernels.check(coef, sigma, pi, pi.shape[1], PI_TOLERANCE):
+            return np.zeros(a, bool), []
+    elif a:  # the fast path, every tick: ufunc reductions straight, no Python-level wrappers
         sums = _add(pi, axis=-1, dtype=np.float64)  # (A,)
         lo, hi = float(_min(coef, axis=None)), float(_max(coef, axis=None))
         if (-math.inf < lo and hi < math.inf and 0.0 < float(_min(sigma, axis=None))
@@ -66,6 +70,12 @@ def check_outputs(coef: np.ndarray, sigma: np.ndarray, pi: np.ndarray) -> tuple[
         if not ok.all():
             problems.append(f"{name} in rows {np.flatnonzero(~ok).tolist()}")
     return bad, problems
+
+
+def _compiled(*arrays: np.ndarray) -> bool:
+    """The compiled output loops apply: built, and every array float32 and C-contiguous (the engines' outputs)."""
+    return native.kernels is not None and all(
+        isinstance(x, np.ndarray) and x.dtype == np.float32 and x.flags.c_contiguous for x in arrays)
 
 
 def _times(times: object, what: str = "times") -> np.ndarray:
@@ -229,15 +239,29 @@ class OutputDecoder:
 
         coef (A, K, 2, D), sigma (A, K, 2, T), pi (A, K), origins (A, 2).
         Returns ranked coef (A, K, 2, D), pi (A, K), means (A, K, T, 2), sigmas (A, K, T, 2), float64.
+        A mean is ``((c_0 b_0 + c_1 b_1) + ...) + origin`` with products and sums in that order (not a
+        BLAS product, whose order is the library's): compiled (``plop_runtime/_kernels.c``) for
+        float32 outputs, NumPy otherwise, the same bits either way.
         """
+        origins = np.asarray(origins, np.float64)
+        if _compiled(coef, sigma, pi) and coef.ndim == 4 and coef.shape[2] == 2 and sigma.ndim == 4:
+            a, k, _, d = coef.shape
+            t = self._basis_t.shape[1]
+            if sigma.shape == (a, k, 2, t) and pi.shape == (a, k) and origins.shape == (a, 2) and d == self._basis_t.shape[0]:
+                out = (np.empty((a, k, 2, d)), np.empty((a, k)), np.empty((a, k, t, 2)), np.empty((a, k, t, 2)))
+                native.kernels.decode(coef, sigma, pi, np.ascontiguousarray(origins), self._basis_t, a, k, d, t, *out)
+                return out
         order = rank_modes(pi)  # (A, K)
         rows = np.arange(order.shape[0])[:, None]  # (A, 1)
         # Gather, then widen: the same values as widening first, on the ranked copy only.
         coef = np.asarray(coef)[rows, order].astype(np.float64)  # (A, K, 2, D)
         sigma = np.asarray(sigma)[rows, order].astype(np.float64)  # (A, K, 2, T)
         pi = np.asarray(pi)[rows, order].astype(np.float64)  # (A, K)
-        means = np.swapaxes(coef @ self._basis_t, -1, -2)  # (A, K, T, 2); matmul, not einsum: 20x faster here
-        means = means + origins[:, None, None, :]
+        basis = self._basis_t  # (D, T)
+        rel = coef[..., 0, None] * basis[0]  # (A, K, 2, T)
+        for j in range(1, basis.shape[0]):
+            rel = rel + coef[..., j, None] * basis[j]
+        means = np.swapaxes(rel, -1, -2) + origins[:, None, None, :]  # (A, K, T, 2)
         sigmas = np.swapaxes(sigma, -1, -2)  # (A, K, T, 2)
         return coef, pi, means, sigmas
 

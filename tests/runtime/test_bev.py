@@ -71,7 +71,7 @@ def test_boxes_class_state_and_mixing_with_lidar():
     assert bev2[2, 60, 10] == 2 and bev2[3, 60, 10] == 3
 
 
-def test_dropped_points_are_counted():
+def test_dropped_points_are_counted(tick_kernels):
     pts = [[1.0, 1.0, 1.0], [np.nan, 1.0, 1.0], [1.0, np.inf, 1.0], [2.0, 2.0, 0.1], [2.0, 2.0, 0.25],
            [200.0, 0.0, 1.0], [0.0, -50.0, 1.0], [85.0, 0.0, 1.0]]
     bev, stats = one_frame(pts)
@@ -259,6 +259,41 @@ def test_render_stack_edge_cells_bit_identical(tick_kernels):
     assert got.tobytes() == ref.tobytes()
     assert not got[:, 4].any() and got[4].any()
 
+
+
+def test_render_stack_sparse_frames_and_large_lidar_counts_bit_identical(tick_kernels):
+    """Only a few frames kept (the compiled form zeroes the blocks around them itself, so a dirty
+    out buffer must come back as zeros there), and lidar counts past the log1p table or not whole
+    (they take np.log1p, not the table)."""
+    from plop_runtime.bev import LOG1P_TABLE
+
+    x = np.array([0.2, 5.3, -7.9, 12.0, 30.4, -40.1])
+    y = np.array([0.1, -2.2, 3.3, 8.0, -9.5, 0.0])
+    lidar = np.array([LOG1P_TABLE - 1, LOG1P_TABLE, 3 * LOG1P_TABLE + 7, 2.5, 0.0, 1e9])
+    cells = FrameCells(x, y, np.ones(6), lidar, np.zeros(6, np.int8), np.zeros(6, np.int8))
+    history = [None] * F
+    history[2] = (cells, np.array([0.0, 0.0, 0.1]))
+    history[7] = (cells, np.array([1.0, 0.5, 0.0]))
+    now = np.array([2.0, 0.4, -0.05])
+    got = render_stack(history, now, CFG, out=np.full(CFG.bev_shape, np.nan, np.float32))
+    ref = _reference_render_stack(history, now, CFG)
+    assert got.tobytes() == ref.tobytes()
+    assert np.count_nonzero(got[4, 2]) == 5 and not got[:, [0, 1, 3, 6, 8, F - 1]].any()
+
+
+def test_log1p_table_is_numpys_log1p():
+    """The compiled binning's table holds exactly what np.log1p gives a count, whatever the array around it."""
+    from plop_runtime.bev import LOG1P_TABLE, _log1p_table
+
+    table = _log1p_table()
+    counts = np.arange(LOG1P_TABLE, dtype=np.float64)
+    assert table.dtype == np.float32 and table.shape == (LOG1P_TABLE,)
+    rng = np.random.default_rng(0)
+    for size in (1, 3, 7, 8, 17, 1000):
+        pick = rng.integers(0, LOG1P_TABLE, size)
+        assert np.log1p(counts[pick]).astype(np.float32).tobytes() == table[pick].tobytes()
+    for k in (0, 1, 2, 255, LOG1P_TABLE - 1):
+        assert np.float32(np.log1p(np.float64(k))) == table[k]
 
 def test_stored_sample_bev_is_reproduced_bit_for_bit(tick_kernels):
     """A fixed drive through the runtime's InputBuilder gives the stored digest of the BEV and image."""

@@ -166,3 +166,84 @@ def test_target_point_on_top_mode(decoder):
     expected = np.array([poly.evaluate(ego.coef[0, a], [1.0])[0] for a in range(2)])
     np.testing.assert_allclose(pred.target_point(), expected, atol=1e-12)
     np.testing.assert_allclose(pred.target_point(2.0), ego.means[0, 19], atol=1e-9)
+
+
+# The compiled output loops (plop_runtime/_kernels.c: check, decode) give the NumPy form's bits. ----
+
+@pytest.mark.parametrize("seed", range(4))
+def test_decode_bit_identical_in_both_forms(seed, tick_kernels, monkeypatch):
+    from plop_runtime import native
+
+    rng = np.random.default_rng(seed)
+    a, k, t, d = 11, 12, 40, 4
+    dec = OutputDecoder(t, DT, d)
+    coef = rng.normal(0, 3, (a, k, 2, d)).astype(np.float32)
+    sigma = rng.uniform(0.01, 5, (a, k, 2, t)).astype(np.float32)
+    pi = rng.dirichlet(np.ones(k), a).astype(np.float32)
+    pi[1, [7, 2, 5]] = 0.5  # ties keep the network's order
+    pi[2, [0, 4]] = np.nan  # NaN ranks last, in order
+    pi[3, 3] = -0.0
+    pi[3, 6] = 0.0
+    origins = rng.uniform(-50, 50, (a, 2))
+    got = dec.decode(coef, sigma, pi, origins)
+    monkeypatch.setattr(native, "kernels", None)
+    ref = dec.decode(coef, sigma, pi, origins)
+    for g, r in zip(got, ref):
+        assert g.shape == r.shape and g.dtype == r.dtype and g.tobytes() == np.ascontiguousarray(r).tobytes()
+    np.testing.assert_array_equal(got[0][1, :3], coef[1, [2, 5, 7]])
+    assert np.isnan(got[1][2, -2:]).all()
+    # The means are the polynomial on the grid (the basis product within rounding of BLAS's).
+    np.testing.assert_allclose(got[2], np.swapaxes(got[0] @ dec._basis_t, -1, -2) + origins[:, None, None],
+                               rtol=1e-12, atol=1e-9)
+
+
+def _sum_orders(row):
+    """NumPy's float64 sum of a float32 row, and the plain left-to-right one."""
+    ref = float(np.add.reduce(row[None], axis=-1, dtype=np.float64)[0])
+    seq = 0.0
+    for v in row.astype(np.float64):
+        seq += v
+    return ref, seq
+
+
+@pytest.mark.parametrize("k", [8, 12, 13, 20])  # under 8 modes NumPy sums left to right
+def test_output_check_decides_as_numpy_at_the_tolerance_edge(k, tick_kernels, monkeypatch):
+    """pi rows whose NumPy sum and a plain left-to-right sum straddle 1 + tolerance: the compiled
+    check must sum in NumPy's order to decide the same."""
+    from plop_runtime import outputs
+
+    rng = np.random.default_rng(k)
+    straddled = 0
+    for _ in range(3000):
+        row = (rng.random(k) * 10.0 ** rng.uniform(-12, 0, k)).astype(np.float32)
+        row[0] = np.float32(1.0005) - row[1:].astype(np.float32).sum()
+        ref, seq = _sum_orders(row)
+        if ref == seq or min(ref, seq) <= 1.0:
+            continue
+        tol = (ref + seq) / 2 - 1.0
+        if not min(ref, seq) < 1.0 + tol < max(ref, seq):
+            continue
+        straddled += 1
+        monkeypatch.setattr(outputs, "PI_TOLERANCE", tol)
+        coef = np.zeros((1, k, 2, 4), np.float32)
+        sigma = np.ones((1, k, 2, 5), np.float32)
+        bad, _ = outputs.check_outputs(coef, sigma, row[None])
+        assert bool(bad[0]) == (ref > 1.0 + tol)
+    assert straddled >= 3
+
+
+def test_output_check_fast_path_flags_what_numpy_flags(tick_kernels):
+    from plop_runtime.outputs import check_outputs
+
+    rng = np.random.default_rng(3)
+    coef = rng.normal(size=(4, K, 2, D)).astype(np.float32)
+    sigma = rng.uniform(0.1, 1, (4, K, 2, T)).astype(np.float32)
+    pi = rng.dirichlet(np.ones(K), 4).astype(np.float32)
+    bad, problems = check_outputs(coef, sigma, pi)
+    assert not bad.any() and problems == []
+    for field, index, value, message in [("coef", (1, 0, 0, 0), np.inf, "non-finite"), ("sigma", (2, 1, 1, 3), 0.0, "sigma <= 0"),
+                                         ("sigma", (0, 0, 0, 0), np.nan, "non-finite"), ("pi", (3, 2), -0.1, "pi not a distribution")]:
+        arrays = {"coef": coef.copy(), "sigma": sigma.copy(), "pi": pi.copy()}
+        arrays[field][index] = value
+        bad, problems = check_outputs(arrays["coef"], arrays["sigma"], arrays["pi"])
+        assert bad.tolist() == [i == index[0] for i in range(4)] and message in problems[0]

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from plop_runtime.config import PLOPConfig
+
 from plop_runtime.errors import FrameRateError, TimestampError
 from plop_runtime.metrics import constant_velocity
 from plop_runtime.tracks import TrackFrame, encode_nbr_past, fill_gaps, next_tick
@@ -64,3 +65,63 @@ def test_a_newly_seen_car_keeps_its_speed_in_the_window():
     cv = constant_velocity(past - past[:, -1:], 1, dt, cfg.cv_steps)  # (1, 1, 1, 2)
     np.testing.assert_allclose(cv[0, 0, 0], [10.0 * dt, 0.0], atol=1e-12)
     assert gaps == cfg.nbr_past - 3
+
+
+# The compiled track window (plop_runtime/_kernels.c: lookup + tracks) is bit-identical to the NumPy form.
+
+def _random_track_frames(rng, ticks, ids_pool):
+    frames = []
+    for tick in ticks:
+        present = rng.random(len(ids_pool)) < 0.6
+        ids = ids_pool[present]
+        box = np.column_stack([rng.uniform(-60, 60, len(ids)), rng.uniform(-20, 20, len(ids)),
+                               rng.uniform(-3, 3, len(ids)), np.full(len(ids), 4.0), np.full(len(ids), 2.0)])
+        det = Detections(rng.permutation(ids), np.ones(len(ids), np.int64), np.ones(len(ids), np.int64), box)
+        pose = np.array([rng.uniform(-1e5, 1e5), rng.uniform(-1e5, 1e5), rng.uniform(-np.pi, np.pi)])
+        frames.append(TrackFrame.from_detections(det, pose, tick))
+    return frames
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("gap_fill", ["linear", "hold"])
+def test_track_windows_bit_identical_in_both_forms(seed, gap_fill, tick_kernels, monkeypatch):
+    from plop_runtime import native
+    from plop_runtime.tracks import encode_ego_past
+
+    rng = np.random.default_rng(seed)
+    cfg = PLOPConfig.preset("tiny").replace(gap_fill=gap_fill)
+    current = 40
+    ticks = sorted(set(rng.integers(current - cfg.nbr_past - 3, current + 1, 12).tolist()) | {current})
+    ids_pool = np.array([3, 8, 11, 20, 21, 99, 1000])
+    frames = _random_track_frames(rng, ticks, ids_pool)
+    wanted = np.concatenate([frames[-1].track_id, [5, 77]])  # two never seen: all-unknown rows
+    pose = np.array([rng.uniform(-1e3, 1e3), rng.uniform(-1e3, 1e3), rng.uniform(-np.pi, np.pi)])
+    ego_ticks = np.array(sorted(rng.choice(np.arange(current - cfg.ego_past - 2, current + 1), 9, replace=False)))
+    ego_poses = rng.uniform(-500, 500, (len(ego_ticks), 3))
+    results = {}
+    for form in ("compiled", "numpy"):
+        if form == "numpy":
+            monkeypatch.setattr(native, "kernels", None)
+        for first in (0, current - 5, current):
+            nbr, nbr_gaps = encode_nbr_past(frames, wanted, current, first, pose, cfg)
+            ego, ego_gaps = encode_ego_past(ego_ticks, ego_poses, pose, current, first, cfg)
+            results[form, first] = (nbr.tobytes(), nbr.shape, nbr_gaps, ego.tobytes(), ego.shape, ego_gaps)
+    for first in (0, current - 5, current):
+        assert results["compiled", first] == results["numpy", first]
+
+
+def test_lookup_kernel_checks_its_frames():
+    from plop_runtime import native
+
+    if native.kernels is None:
+        pytest.skip("plop_runtime._kernels not built")
+    xy, known = np.zeros((1, 4, 2)), np.zeros((1, 4), bool)
+    ids = np.array([1], np.int64)
+    with pytest.raises(ValueError, match="frame ids"):
+        native.kernels.lookup(ids, ((0, np.array([1], np.int32), np.zeros((1, 2))),), xy, known)
+    with pytest.raises(ValueError, match="slot 4 outside"):
+        native.kernels.lookup(ids, ((4, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
+    with pytest.raises(ValueError, match=r"\(M, 2\)"):
+        native.kernels.lookup(ids, ((0, np.array([1], np.int64), np.zeros((2, 2))),), xy, known)
+    native.kernels.lookup(ids, ((2, np.array([0, 1, 5], np.int64), np.arange(6.0).reshape(3, 2)),), xy, known)
+    assert known.tolist() == [[False, False, True, False]] and xy[0, 2].tolist() == [2.0, 3.0]
