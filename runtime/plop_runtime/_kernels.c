@@ -98,6 +98,10 @@ typedef struct {
     Py_ssize_t local;
 } Bin;
 
+/* v / cell, skipping the division for 1 m cells (the presets'): x / 1.0 is x exactly, NaN and
+ * infinities included, so the result is the same bits either way. */
+static inline double per_cell(double v, double cell, int unit) { return unit ? v : v / cell; }
+
 static int need(const char *func, Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, const char *name) {
     if (b->len != items * itemsize) {
         PyErr_Format(PyExc_ValueError, "_kernels.%s: %s has %zd bytes, expected %zd", func, name, b->len,
@@ -155,7 +159,9 @@ static PyObject *render(PyObject *self, PyObject *args) {
     double *lid_out = lid.buf;
     const Py_ssize_t plane = frames * size;
     Py_ssize_t rest = 0, zeroed = 0;
+    const int unit = cell == 1.0;
     Py_BEGIN_ALLOW_THREADS
+    memset(map, 0xff, (size_t)size * sizeof(int));
     for (Py_ssize_t p = 0; p <= p_count; p++) {
         /* Zero the frame blocks up to this frame's (missing frames' blocks stay zero), then bin. */
         const Py_ssize_t upto = p < p_count ? sl[p] + 1 : frames;
@@ -164,9 +170,9 @@ static PyObject *render(PyObject *self, PyObject *args) {
                 memset(planes + q * plane + zeroed * size, 0, (size_t)size * sizeof(float));
         if (p == p_count)
             break;
-        /* Each frame bins into its own block of the stack: bins never mix frames, so a per-frame map
-         * over the nx * ny grid (10 kB, in L1) replaces the global sort of the NumPy form. */
-        memset(map, 0xff, (size_t)size * sizeof(int));
+        /* Each frame bins into its own block of the stack: bins never mix frames, so a map over the
+         * nx * ny grid (10 kB, in L1; cleared once, then only at the entries a frame used) replaces
+         * the global sort of the NumPy form. */
         Py_ssize_t nb = 0;
         const double cf = cosv[p], sf = sinv[p], nsf = -sinv[p], tfx = txv[p], tfy = tyv[p];
         for (Py_ssize_t i = st[p]; i < st[p + 1]; i++) {
@@ -175,7 +181,7 @@ static PyObject *render(PyObject *self, PyObject *args) {
             const double x = (a + b) + tfx;
             const double e = sf * r[0], f = cf * r[1];
             const double y = (e + f) + tfy;
-            const double ix = floor((x - x0) / cell), iy = floor((y - y0) / cell);
+            const double ix = floor(per_cell(x - x0, cell, unit)), iy = floor(per_cell(y - y0, cell, unit));
             if (!(ix >= 0 && ix < (double)nx && iy >= 0 && iy < (double)ny))
                 continue;
             const Py_ssize_t local = (Py_ssize_t)(ix * (double)ny + iy);
@@ -198,11 +204,12 @@ static PyObject *render(PyObject *self, PyObject *args) {
         const Py_ssize_t block = sl[p] * size;
         for (Py_ssize_t k = 0; k < nb; k++) {
             const Bin *bn = bins + k;
+            map[bn->local] = -1;
             if (bn->w == 0.0)
                 continue;
             const Py_ssize_t ixi = bn->local / ny, iyi = bn->local % ny, flat = block + bn->local;
-            planes[flat] = (float)((bn->sx / bn->w - (x0 + ((double)ixi + 0.5) * cell)) / cell);
-            planes[plane + flat] = (float)((bn->sy / bn->w - (y0 + ((double)iyi + 0.5) * cell)) / cell);
+            planes[flat] = (float)per_cell(bn->sx / bn->w - (x0 + ((double)ixi + 0.5) * cell), cell, unit);
+            planes[plane + flat] = (float)per_cell(bn->sy / bn->w - (y0 + ((double)iyi + 0.5) * cell), cell, unit);
             planes[2 * plane + flat] = (float)bn->state;
             planes[3 * plane + flat] = (float)bn->cls;
             /* A whole lidar count below the table's length: NumPy's own log1p result, looked up. */
@@ -234,6 +241,7 @@ static PyObject *cells(PyObject *self, PyObject *args) {
         return NULL;
     PyObject *result = NULL;
     Py_buffer *all[] = {&points, &corners, &cls, &state, &out, &codes, &counts};
+    int *map = NULL;
     double *acc = NULL;
     int64_t *cnt = NULL;
     const Py_ssize_t size = nx * ny;
@@ -248,11 +256,15 @@ static PyObject *cells(PyObject *self, PyObject *args) {
         !need(fn, &state, k_count, sizeof(int64_t), "state") || !need(fn, &out, size, 6 * sizeof(double), "out") ||
         !need(fn, &codes, size, 2, "codes") || !need(fn, &counts, 3, sizeof(int64_t), "counts"))
         goto done;
-    /* Dense accumulators over the capture grid (a few thousand cells): sums of x, y, the lidar
-     * count, then the point count and the two codes. */
-    acc = PyMem_Calloc((size_t)size * 3, sizeof(double));
-    cnt = PyMem_Calloc((size_t)size * 3, sizeof(int64_t));
-    if (!acc || !cnt) {
+    /* A map over the capture grid (one int a cell: 30 kB at the paper preset, zeroed once) to
+     * per-cell sums held only for the occupied cells: dense double accumulators over the whole
+     * grid were 360 kB to clear every tick. Sums of x, y, the lidar count; the point count and the
+     * two codes. */
+    const Py_ssize_t most = p_count + k_count < size ? p_count + k_count : size;
+    map = PyMem_Malloc((size_t)size * sizeof(int));
+    acc = PyMem_Malloc((size_t)(most > 0 ? most : 1) * 3 * sizeof(double));
+    cnt = PyMem_Malloc((size_t)(most > 0 ? most : 1) * 3 * sizeof(int64_t));
+    if (!map || !acc || !cnt) {
         PyErr_NoMemory();
         goto done;
     }
@@ -261,57 +273,71 @@ static PyObject *cells(PyObject *self, PyObject *args) {
     double *o = out.buf;
     int8_t *cd = codes.buf;
     int64_t *stats = counts.buf;
-    Py_ssize_t m = 0;
+    Py_ssize_t m = 0, used = 0;
+    const int unit = cell == 1.0;
     Py_BEGIN_ALLOW_THREADS
+    memset(map, 0xff, (size_t)size * sizeof(int));
     int64_t non_finite = 0, ground = 0, outside = 0;
     /* Lidar points first, then box points, each in input order: the order NumPy's bincount sums
      * the concatenation in, so every sum rounds the same. */
-    for (Py_ssize_t i = 0; i < p_count; i++) {
-        const double x = pt[ncols * i], y = pt[ncols * i + 1], z = pt[ncols * i + 2];
-        if (!(isfinite(x) && isfinite(y) && isfinite(z))) {
-            non_finite++;
-            continue;
+    for (Py_ssize_t i = 0; i < p_count + k_count; i++) {
+        const int lidar = i < p_count;
+        double x, y;
+        if (lidar) {
+            x = pt[ncols * i];
+            y = pt[ncols * i + 1];
+            const double z = pt[ncols * i + 2];
+            if (!(isfinite(x) && isfinite(y) && isfinite(z))) {
+                non_finite++;
+                continue;
+            }
+            if (!(z >= ground_z)) {
+                ground++;
+                continue;
+            }
+        } else {
+            x = cr[2 * (i - p_count)];
+            y = cr[2 * (i - p_count) + 1];
         }
-        if (!(z >= ground_z)) {
-            ground++;
-            continue;
-        }
-        const double ix = floor((x - x0) / cell), iy = floor((y - y0) / cell);
+        const double ix = floor(per_cell(x - x0, cell, unit)), iy = floor(per_cell(y - y0, cell, unit));
         if (!(ix >= 0 && ix < (double)nx && iy >= 0 && iy < (double)ny)) {
-            outside++;
+            if (lidar)
+                outside++;
             continue;
         }
         const Py_ssize_t f = (Py_ssize_t)(ix * (double)ny + iy);
-        acc[3 * f] += x;
-        acc[3 * f + 1] += y;
-        cnt[3 * f]++;
-        acc[3 * f + 2] += 1.0;
+        int b = map[f];
+        if (b < 0) {
+            b = (int)used++;
+            map[f] = b;
+            acc[3 * b] = acc[3 * b + 1] = acc[3 * b + 2] = 0.0;
+            cnt[3 * b] = cnt[3 * b + 1] = cnt[3 * b + 2] = 0;
+        }
+        acc[3 * b] += x;
+        acc[3 * b + 1] += y;
+        cnt[3 * b]++;
+        if (lidar) {
+            acc[3 * b + 2] += 1.0;
+        } else {
+            const Py_ssize_t j = i - p_count;
+            if (cl[j] > cnt[3 * b + 1]) cnt[3 * b + 1] = cl[j];
+            if (sc[j] > cnt[3 * b + 2]) cnt[3 * b + 2] = sc[j];
+        }
     }
-    for (Py_ssize_t i = 0; i < k_count; i++) {
-        const double x = cr[2 * i], y = cr[2 * i + 1];
-        const double ix = floor((x - x0) / cell), iy = floor((y - y0) / cell);
-        if (!(ix >= 0 && ix < (double)nx && iy >= 0 && iy < (double)ny))
+    for (Py_ssize_t f = 0; f < size; f++) {  /* increasing flat index, as np.flatnonzero gives them */
+        const int b = map[f];
+        if (b < 0)
             continue;
-        const Py_ssize_t f = (Py_ssize_t)(ix * (double)ny + iy);
-        acc[3 * f] += x;
-        acc[3 * f + 1] += y;
-        cnt[3 * f]++;
-        if (cl[i] > cnt[3 * f + 1]) cnt[3 * f + 1] = cl[i];
-        if (sc[i] > cnt[3 * f + 2]) cnt[3 * f + 2] = sc[i];
-    }
-    for (Py_ssize_t f = 0; f < size; f++) {
-        if (cnt[3 * f] == 0)
-            continue;
-        const double w = (double)cnt[3 * f];
+        const double w = (double)cnt[3 * b];
         double *row = o + 6 * m;
-        row[0] = acc[3 * f] / w;
-        row[1] = acc[3 * f + 1] / w;
+        row[0] = acc[3 * b] / w;
+        row[1] = acc[3 * b + 1] / w;
         row[2] = w;
-        row[3] = acc[3 * f + 2];
-        row[4] = (double)(int8_t)cnt[3 * f + 1];
-        row[5] = (double)(int8_t)cnt[3 * f + 2];
-        cd[2 * m] = (int8_t)cnt[3 * f + 1];
-        cd[2 * m + 1] = (int8_t)cnt[3 * f + 2];
+        row[3] = acc[3 * b + 2];
+        row[4] = (double)(int8_t)cnt[3 * b + 1];
+        row[5] = (double)(int8_t)cnt[3 * b + 2];
+        cd[2 * m] = (int8_t)cnt[3 * b + 1];
+        cd[2 * m + 1] = (int8_t)cnt[3 * b + 2];
         m++;
     }
     stats[0] = non_finite;
@@ -320,6 +346,7 @@ static PyObject *cells(PyObject *self, PyObject *args) {
     Py_END_ALLOW_THREADS
     result = PyLong_FromSsize_t(m);
 done:
+    PyMem_Free(map);
     PyMem_Free(acc);
     PyMem_Free(cnt);
     for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)

@@ -225,15 +225,21 @@ def test_frame_cells_bit_identical_to_the_reference(seed, tick_kernels):
                 assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), field
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed, tick_kernels):
+@pytest.mark.parametrize("seed,cell", [(0, 1.0), (1, 1.0), (2, 0.7)])
+def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed, cell, tick_kernels):
+    # 1 m cells (the presets': the compiled loops skip the division by 1) and another size.
+    cfg = CFG if cell == 1.0 else CFG.replace(bev_cell=cell, bev_x_range=(-42.35, 42.35), bev_y_range=(-7.35, 7.35))
     drive = _drive(seed)
-    history = [(frame_cells(p, d, CFG)[0], pose) for p, d, pose in drive]
+    for p, d, _ in drive[:2]:
+        got_cells, got_stats = frame_cells(p, d, cfg)
+        ref_cells, ref_stats = _reference_frame_cells(p, d, cfg)
+        assert got_stats == ref_stats and got_cells.packed.tobytes() == ref_cells.packed.tobytes()
+    history = [(frame_cells(p, d, cfg)[0], pose) for p, d, pose in drive]
     history[3] = None  # a missing frame
-    history[5] = (frame_cells(np.zeros((0, 3)), Detections.empty(), CFG)[0], drive[5][2])  # an empty sweep
+    history[5] = (frame_cells(np.zeros((0, 3)), Detections.empty(), cfg)[0], drive[5][2])  # an empty sweep
     now = drive[-1][2]
-    got = render_stack(history, now, CFG, out=np.full(CFG.bev_shape, 3.0, np.float32))
-    ref = _reference_render_stack(history, now, CFG)
+    got = render_stack(history, now, cfg, out=np.full(cfg.bev_shape, 3.0, np.float32))
+    ref = _reference_render_stack(history, now, cfg)
     assert got.dtype == ref.dtype and got.tobytes() == ref.tobytes()
     assert np.count_nonzero(got[2]) > 0 and np.count_nonzero(got[4]) > 100  # codes and lidar both exercised
 
