@@ -25,11 +25,15 @@
  *
  * cells: plop_runtime.bev.frame_cells's reduction of one sweep and its box points to capture cells.
  *
- * cells(points, ncols, corners, cls, state, ground_z, x0, y0, cell, nx, ny, out, codes, counts) -> M
- *   points  float64 (P, ncols) x, y, z(, ...) of the sweep, C-contiguous
- *   corners float64 (K, 2) box points; cls, state int64 (K): their codes (1 + class / state index)
+ * cells(points, ncols, boxes, cos, sin, cls, state, ground_z, x0, y0, cell, nx, ny, out, codes, counts) -> M
+ *   points  float32 or float64 (P, ncols) x, y, z(, ...) of the sweep, C-contiguous (float32 is
+ *           widened point by point, exactly as NumPy's astype does)
+ *   boxes   float64 (K, 5) the valid boxes [x, y, yaw, length, width]; cos, sin float64 (K) of their
+ *           yaw (NumPy's); cls, state int64 (K) their class and state indices. Each box adds five
+ *           points, its four corners and its centre, computed as geometry.box_points does
  *   out     float64 (nx * ny, 6) written: per occupied cell (increasing flat index) mean x, mean y,
- *           point count, lidar count, cls, state; codes int8 (nx * ny, 2) written: cls, state
+ *           point count, lidar count, cls, state (1 + the highest index, 0 without a box point);
+ *           codes int8 (nx * ny, 2) written: cls, state
  *   counts  int64 (3) written: non-finite points, ground points, points outside the capture grid
  * Returns the number of occupied cells M (rows 0 .. M - 1 of out and codes).
  *
@@ -97,6 +101,24 @@ typedef struct {
     int64_t state, cls;
     Py_ssize_t local;
 } Bin;
+
+/* A C-contiguous buffer of items of one of the struct kinds in `kinds` (e.g. "lq" for int64), of
+ * `itemsize` bytes (0: any size, e.g. "fd" for float32 or float64): arguments whose type the
+ * kernel reads are checked here, not trusted. */
+static int typed(PyObject *obj, Py_buffer *b, const char *kinds, Py_ssize_t itemsize, const char *func, const char *name) {
+    if (PyObject_GetBuffer(obj, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return 0;
+    const char *f = b->format ? b->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@')
+        f++;
+    if ((itemsize && b->itemsize != itemsize) || strlen(f) != 1 || !strchr(kinds, *f)) {
+        PyErr_Format(PyExc_ValueError, "_kernels.%s: %s must be C-contiguous %zd-byte '%s' items, got format '%s'",
+                     func, name, itemsize, kinds, b->format ? b->format : "B");
+        PyBuffer_Release(b);
+        return 0;
+    }
+    return 1;
+}
 
 /* v / cell, skipping the division for 1 m cells (the presets'): x / 1.0 is x exactly, NaN and
  * infinities included, so the result is the same bits either way. */
@@ -233,27 +255,33 @@ done:
 }
 
 static PyObject *cells(PyObject *self, PyObject *args) {
-    Py_buffer points, corners, cls, state, out, codes, counts;
+    PyObject *points_obj;
+    Py_buffer points, boxes, cs, sn, cls, state, out, codes, counts;
     Py_ssize_t ncols, nx, ny;
     double ground_z, x0, y0, cell;
-    if (!PyArg_ParseTuple(args, "y*ny*y*y*ddddnnw*w*w*", &points, &ncols, &corners, &cls, &state, &ground_z, &x0, &y0,
-                          &cell, &nx, &ny, &out, &codes, &counts))
+    if (!PyArg_ParseTuple(args, "Ony*y*y*y*y*ddddnnw*w*w*", &points_obj, &ncols, &boxes, &cs, &sn, &cls, &state, &ground_z,
+                          &x0, &y0, &cell, &nx, &ny, &out, &codes, &counts))
         return NULL;
     PyObject *result = NULL;
-    Py_buffer *all[] = {&points, &corners, &cls, &state, &out, &codes, &counts};
+    const char *fn = "cells";
+    int have_points = typed(points_obj, &points, "fd", 0, fn, "points");
+    Py_buffer *all[] = {&boxes, &cs, &sn, &cls, &state, &out, &codes, &counts};
     int *map = NULL;
     double *acc = NULL;
     int64_t *cnt = NULL;
+    if (!have_points)
+        goto done;
     const Py_ssize_t size = nx * ny;
-    const Py_ssize_t k_count = corners.len / (Py_ssize_t)(2 * sizeof(double));
-    if (ncols < 3 || size <= 0 || points.len % (Py_ssize_t)(ncols * sizeof(double)) != 0) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.cells: points must be float64 (P, ncols >= 3), grid non-empty");
+    const Py_ssize_t n_boxes = boxes.len / (Py_ssize_t)(5 * sizeof(double));
+    const Py_ssize_t k_count = 5 * n_boxes;
+    if (ncols < 3 || size <= 0 || points.len % (ncols * points.itemsize) != 0) {
+        PyErr_SetString(PyExc_ValueError, "_kernels.cells: points must be (P, ncols >= 3), grid non-empty");
         goto done;
     }
-    const Py_ssize_t p_count = points.len / (Py_ssize_t)(ncols * sizeof(double));
-    const char *fn = "cells";
-    if (!need(fn, &corners, k_count, 2 * sizeof(double), "corners") || !need(fn, &cls, k_count, sizeof(int64_t), "cls") ||
-        !need(fn, &state, k_count, sizeof(int64_t), "state") || !need(fn, &out, size, 6 * sizeof(double), "out") ||
+    const Py_ssize_t p_count = points.len / (ncols * points.itemsize);
+    if (!need(fn, &boxes, n_boxes, 5 * sizeof(double), "boxes") || !need(fn, &cs, n_boxes, sizeof(double), "cos") ||
+        !need(fn, &sn, n_boxes, sizeof(double), "sin") || !need(fn, &cls, n_boxes, sizeof(int64_t), "cls") ||
+        !need(fn, &state, n_boxes, sizeof(int64_t), "state") || !need(fn, &out, size, 6 * sizeof(double), "out") ||
         !need(fn, &codes, size, 2, "codes") || !need(fn, &counts, 3, sizeof(int64_t), "counts"))
         goto done;
     /* A map over the capture grid (one int a cell: 30 kB at the paper preset, zeroed once) to
@@ -268,8 +296,12 @@ static PyObject *cells(PyObject *self, PyObject *args) {
         PyErr_NoMemory();
         goto done;
     }
-    const double *pt = points.buf, *cr = corners.buf;
+    const float *pf = points.itemsize == 4 ? points.buf : NULL;
+    const double *pd = points.itemsize == 8 ? points.buf : NULL;
+    const double *bx = boxes.buf, *bc = cs.buf, *bs = sn.buf;
     const int64_t *cl = cls.buf, *sc = state.buf;
+    /* geometry.box_points' unit offsets: the four corners, then the centre. */
+    static const double half[5][2] = {{0.5, 0.5}, {0.5, -0.5}, {-0.5, -0.5}, {-0.5, 0.5}, {0.0, 0.0}};
     double *o = out.buf;
     int8_t *cd = codes.buf;
     int64_t *stats = counts.buf;
@@ -284,9 +316,9 @@ static PyObject *cells(PyObject *self, PyObject *args) {
         const int lidar = i < p_count;
         double x, y;
         if (lidar) {
-            x = pt[ncols * i];
-            y = pt[ncols * i + 1];
-            const double z = pt[ncols * i + 2];
+            const double z = pf ? (double)pf[ncols * i + 2] : pd[ncols * i + 2];
+            x = pf ? (double)pf[ncols * i] : pd[ncols * i];
+            y = pf ? (double)pf[ncols * i + 1] : pd[ncols * i + 1];
             if (!(isfinite(x) && isfinite(y) && isfinite(z))) {
                 non_finite++;
                 continue;
@@ -295,9 +327,13 @@ static PyObject *cells(PyObject *self, PyObject *args) {
                 ground++;
                 continue;
             }
-        } else {
-            x = cr[2 * (i - p_count)];
-            y = cr[2 * (i - p_count) + 1];
+        } else {  /* box_points: ((c l0 - s l1) + x, (s l0 + c l1) + y), l = half * (length, width) */
+            const Py_ssize_t j = (i - p_count) / 5, q = (i - p_count) % 5;
+            const double *b = bx + 5 * j;
+            const double l0 = half[q][0] * b[3], l1 = half[q][1] * b[4];
+            const double cx = bc[j] * l0, sy = bs[j] * l1, sx = bs[j] * l0, cy = bc[j] * l1;
+            x = (cx - sy) + b[0];
+            y = (sx + cy) + b[1];
         }
         const double ix = floor(per_cell(x - x0, cell, unit)), iy = floor(per_cell(y - y0, cell, unit));
         if (!(ix >= 0 && ix < (double)nx && iy >= 0 && iy < (double)ny)) {
@@ -319,9 +355,9 @@ static PyObject *cells(PyObject *self, PyObject *args) {
         if (lidar) {
             acc[3 * b + 2] += 1.0;
         } else {
-            const Py_ssize_t j = i - p_count;
-            if (cl[j] > cnt[3 * b + 1]) cnt[3 * b + 1] = cl[j];
-            if (sc[j] > cnt[3 * b + 2]) cnt[3 * b + 2] = sc[j];
+            const Py_ssize_t j = (i - p_count) / 5;
+            if (cl[j] + 1 > cnt[3 * b + 1]) cnt[3 * b + 1] = cl[j] + 1;
+            if (sc[j] + 1 > cnt[3 * b + 2]) cnt[3 * b + 2] = sc[j] + 1;
         }
     }
     for (Py_ssize_t f = 0; f < size; f++) {  /* increasing flat index, as np.flatnonzero gives them */
@@ -349,26 +385,11 @@ done:
     PyMem_Free(map);
     PyMem_Free(acc);
     PyMem_Free(cnt);
+    if (have_points)
+        PyBuffer_Release(&points);
     for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)
         PyBuffer_Release(all[i]);
     return result;
-}
-
-/* A C-contiguous buffer of `itemsize`-byte items of one of the struct kinds in `kinds` (e.g. "lq"
- * for int64): the tuple items of lookup() are checked here, not trusted. */
-static int typed(PyObject *obj, Py_buffer *b, const char *kinds, Py_ssize_t itemsize, const char *func, const char *name) {
-    if (PyObject_GetBuffer(obj, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
-        return 0;
-    const char *f = b->format ? b->format : "B";
-    if (*f == '<' || *f == '=' || *f == '@')
-        f++;
-    if (b->itemsize != itemsize || strlen(f) != 1 || !strchr(kinds, *f)) {
-        PyErr_Format(PyExc_ValueError, "_kernels.%s: %s must be C-contiguous %zd-byte '%s' items, got format '%s'",
-                     func, name, itemsize, kinds, b->format ? b->format : "B");
-        PyBuffer_Release(b);
-        return 0;
-    }
-    return 1;
 }
 
 static PyObject *lookup(PyObject *self, PyObject *args) {

@@ -132,11 +132,12 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
     box = np.asarray(detections.box, np.float64).reshape(-1, 5)
     ok = valid_boxes(box)
     stats.detections_invalid = int(len(box) - ok.sum())
+    if native.kernels is not None:  # the compiled loop counts the drops and places the box points itself
+        return _cells_compiled(pts, box[ok], np.asarray(detections.cls, np.int64)[ok],
+                               np.asarray(detections.state, np.int64)[ok], stats, config)
     corners = box_points(box[ok]).reshape(-1, 2)  # (M*5, 2)
     det_cls = np.repeat(np.asarray(detections.cls, np.int64)[ok] + 1, 5)  # (M*5,)
     det_state = np.repeat(np.asarray(detections.state, np.int64)[ok] + 1, 5)
-    if native.kernels is not None:  # the compiled loop counts the drops itself
-        return _cells_compiled(pts, corners, det_cls, det_state, stats, config)
 
     # Columns as float64 (exact for float32 input), one mask for every drop reason, one compress:
     # the same points in the same order, and the same float64 arithmetic, as filtering step by step.
@@ -179,15 +180,20 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
     return cells, stats
 
 
-def _cells_compiled(pts: np.ndarray, corners: np.ndarray, det_cls: np.ndarray, det_state: np.ndarray,
-                    stats: SweepStats, config: PLOPConfig) -> tuple[FrameCells, SweepStats]:
-    """frame_cells's reduction in C (plop_runtime/_kernels.c): the same sums in the same order."""
+def _cells_compiled(pts: np.ndarray, boxes: np.ndarray, cls: np.ndarray, state: np.ndarray, stats: SweepStats,
+                    config: PLOPConfig) -> tuple[FrameCells, SweepStats]:
+    """frame_cells's reduction in C (plop_runtime/_kernels.c): the same sums in the same order.
+
+    boxes (K, 5) are the valid boxes; their five points each are placed in C with box_points's
+    arithmetic, from NumPy's cosine and sine of the yaw (computed here, as box_points does).
+    """
     x0, y0, nx, ny = _capture_grid(config)
-    points = np.ascontiguousarray(pts, np.float64)  # (P, 3 | 4), exact for float32 and integer sweeps
+    if pts.dtype not in (np.float32, np.float64) or not pts.dtype.isnative or not pts.flags.c_contiguous:
+        pts = np.ascontiguousarray(pts, np.float64)  # (P, 3 | 4), exact for float32 and integer sweeps
     rows = np.empty((nx * ny, 6), np.float64)  # (G, 6) at most every capture cell
     codes = np.empty((nx * ny, 2), np.int8)
     counts = np.zeros(3, np.int64)
-    m = native.kernels.cells(points, points.shape[1], np.ascontiguousarray(corners, np.float64), det_cls, det_state,
+    m = native.kernels.cells(pts, pts.shape[1], boxes, np.cos(boxes[:, 2]), np.sin(boxes[:, 2]), cls, state,
                              float(config.lidar_ground_z), x0, y0, float(config.bev_cell), nx, ny, rows, codes, counts)
     stats.non_finite, stats.ground, stats.out_of_range = (int(v) for v in counts)
     if m == 0:

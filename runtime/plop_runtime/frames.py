@@ -86,7 +86,11 @@ class Detections:
 
     def checked_copy(self) -> "Detections":
         """A validated copy whose arrays belong to the runtime (int64 ids and codes, float64 boxes)."""
-        return Detections(*check_detections(self.track_id, self.cls, self.state, self.box))
+        copy = object.__new__(Detections)  # the arrays were just validated: skip __post_init__'s second check
+        for name, value in zip(("track_id", "cls", "state", "box"),
+                               check_detections(self.track_id, self.cls, self.state, self.box)):
+            object.__setattr__(copy, name, value)
+        return copy
 
     def __len__(self) -> int:
         return int(np.shape(self.track_id)[0])

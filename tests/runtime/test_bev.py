@@ -216,7 +216,9 @@ def _drive(seed: int, frames: int = 20, points: int = 4000, config=CFG):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_frame_cells_bit_identical_to_the_reference(seed, tick_kernels):
     for pts, det, _ in _drive(seed, frames=3):
-        for lidar in (pts, pts.astype(np.float64), pts[:, :3]):
+        # float32 read in place, float64, a strided view, big-endian and integer sweeps (widened first)
+        for lidar in (pts, pts.astype(np.float64), pts[:, :3], pts.astype(">f4"),
+                      np.nan_to_num(pts, posinf=1e3, neginf=-1e3).astype(np.int32)):
             got, got_stats = frame_cells(lidar, det, CFG)
             ref, ref_stats = _reference_frame_cells(lidar, det, CFG)
             assert got_stats == ref_stats
