@@ -270,12 +270,12 @@ class OutputDecoder:
                ) -> list[AgentPrediction]:
         if len(names) == 0:
             return []
-        coef, pi, means, sigmas = self.decode(coef, sigma, pi, np.asarray(origins, np.float64).reshape(-1, 2))
+        origins = np.array(origins, np.float64).reshape(-1, 2)  # (A, 2) a copy: each agent keeps a row of it
+        coef, pi, means, sigmas = self.decode(coef, sigma, pi, origins)
         track_ids = track_ids or [None] * len(names)
         classes = classes or [None] * len(names)
-        return [AgentPrediction(names[a], coef[a], pi[a], means[a], sigmas[a],
-                                np.asarray(origins[a], np.float64).copy(), self.times, track_ids[a], classes[a])
-                for a in range(len(names))]
+        return [AgentPrediction(names[a], coef[a], pi[a], means[a], sigmas[a], origins[a], self.times, track_ids[a],
+                                classes[a]) for a in range(len(names))]
 
 
 def seg_classes(seg_logits: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

@@ -82,7 +82,11 @@ class Degradations:
         return [f.name for f in fields(self) if raised.get(f.name) == INFO]
 
     def as_dict(self) -> dict[str, int | bool]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        # Field names cached once (dataclasses.fields() rebuilds its tuple on every call, every tick).
+        return {name: getattr(self, name) for name in _DEGRADATION_FIELDS}
+
+
+_DEGRADATION_FIELDS = tuple(f.name for f in fields(Degradations))
 
 
 @dataclass

@@ -58,7 +58,12 @@ def clean_detections(detections: Detections) -> tuple[Detections, int, int]:
     Returns (kept, number invalid, number of duplicate ids dropped). The BEV and the track
     histories both read the kept set, so a doubled detection is not drawn twice either.
     """
-    ok = np.flatnonzero(valid_boxes(detections.box))
+    valid = valid_boxes(detections.box)
+    if valid.all():  # the usual frame: every box valid; a sort tells whether an id repeats
+        ids = np.sort(np.asarray(detections.track_id, np.int64))
+        if not (ids[1:] == ids[:-1]).any():
+            return detections, 0, 0
+    ok = np.flatnonzero(valid)
     ids = np.asarray(detections.track_id, np.int64)[ok]
     _, first = np.unique(ids, return_index=True)
     keep = ok[np.sort(first)]
