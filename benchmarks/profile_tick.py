@@ -1,6 +1,7 @@
 """Where a tick's pre- and post-processing go, each step against the form it replaced.
 
     python benchmarks/profile_tick.py [--data DIR] [--config paper] [--reps 60] [--gaps 5,18,90]
+    python benchmarks/profile_tick.py --in-loop BUNDLE [--engine openvino] [--data DIR]
 
 On real frames (a drive log, or the procedural drive without --data), in one process with the
 implementations interleaved (same load for both): the newest sweep reduced to cells
@@ -11,6 +12,8 @@ the ego and 10 neighbours on engine-shaped outputs). "NumPy form" rows run what 
 without a C compiler runs (``plop_runtime.native``). The previous implementations are the
 references kept in ``tests/runtime/test_bev.py`` and ``test_preprocess.py`` (which prove the
 outputs bit-identical). Prints median and minimum ms of each, the cores and the load average.
+``--in-loop BUNDLE`` times each step inside ``Predictor.step`` instead, with the bundle's engine
+running between the ticks as in ``plop-bench``'s end-to-end loop.
 """
 
 from __future__ import annotations
@@ -51,6 +54,70 @@ def numpy_forms():
         native.kernels = kernels
 
 
+def in_loop(args: argparse.Namespace) -> None:
+    """Each step's median ms inside Predictor.step, the engine running between the ticks.
+
+    Back to back a tick finds its code and data in cache; in the timed loop the engine (or, in a car,
+    the wait for the next frame) comes between, and every step runs colder. The steps are timed by
+    wrapping the functions Predictor.step calls (about a microsecond each): three passes over the
+    drive, reset between them as plop-bench does, the first 40 ticks of the whole run dropped.
+    """
+    import collections
+
+    from plop_runtime import outputs, predictor, stream
+    from plop_runtime.health import HealthReport
+    from plop_runtime.replay import load_frames, procedural_drive
+
+    timings: dict[str, list[float]] = collections.defaultdict(list)
+
+    def timed(owner, name: str, static: bool = False) -> None:
+        fn = getattr(owner, name)
+
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                timings[name].append(time.perf_counter() - t0)
+        setattr(owner, name, staticmethod(wrapper) if static else wrapper)
+
+    for name in ("checked_frame", "clean_detections", "frame_cells", "resize_image", "normalise_image", "render_stack",
+                 "encode_ego_past", "encode_nbr_past", "select_neighbours"):
+        timed(stream, name)
+    timed(stream.TrackFrame, "from_detections", static=True)
+    timed(predictor, "check_outputs")
+    timed(predictor, "seg_classes")
+    timed(outputs.OutputDecoder, "agents")
+    build = HealthReport.build.__func__
+    HealthReport.build = classmethod(lambda cls, *a, **k: _timed_call(timings, "HealthReport.build", build, cls, *a, **k))
+    frames = load_frames(args.data, count=200) if args.data else procedural_drive(200)
+    totals: dict[str, list[float]] = collections.defaultdict(list)
+    load = os.getloadavg()[0]
+    with predictor.Predictor.from_bundle(args.in_loop, engine=args.engine, threads=2) as pred:
+        for _ in range(3):
+            pred.reset()
+            for frame in frames:
+                health = pred.step(frame).health
+                for key in ("preprocess_ms", "engine_ms", "postprocess_ms"):
+                    totals[key].append(getattr(health, key))
+    skip = 40
+    print(f"{args.in_loop}, engine {args.engine}, {len(frames)} frames x 3 from {args.data or 'procedural drive'}; "
+          f"{len(os.sched_getaffinity(0))} cores; load average before {load:.2f}, after {os.getloadavg()[0]:.2f}")
+    print("| in the loop | median ms |\n|---|---|")
+    for key, values in totals.items():
+        print(f"| {key} (health report) | {np.median(values[skip:]):.3f} |")
+    for name, values in sorted(timings.items(), key=lambda kv: -np.median(kv[1][skip:])):
+        print(f"| {name} | {1e3 * np.median(values[skip:]):.3f} |")
+
+
+def _timed_call(timings, name, fn, *a, **k):
+    t0 = time.perf_counter()
+    try:
+        return fn(*a, **k)
+    finally:
+        timings[name].append(time.perf_counter() - t0)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--data", default=None)
@@ -58,7 +125,14 @@ def main() -> None:
     p.add_argument("--reps", type=int, default=60)
     p.add_argument("--gaps", default="5,18,90", help="ms of idle time before each tick for the 'after a gap' rows "
                                                      "(an engine call takes 15-25 ms; a 10 Hz loop waits about 90)")
+    p.add_argument("--in-loop", metavar="BUNDLE", default=None,
+                   help="instead: time each step inside Predictor.step over the drive, with BUNDLE's real engine "
+                        "between the ticks (as plop-bench's end-to-end loop runs them)")
+    p.add_argument("--engine", default="openvino", help="engine of --in-loop")
     args = p.parse_args()
+    if args.in_loop:
+        in_loop(args)
+        return
     sys.path.insert(0, str(ROOT / "tests" / "runtime"))
     from test_bev import _reference_frame_cells, _reference_render_stack
     from test_preprocess import _reference_normalise
@@ -145,6 +219,8 @@ def main() -> None:
         check_outputs(raw["coef"][1:], raw["sigma"][1:], raw["pi"][1:])
         decoder.agents(raw["coef"], raw["sigma"], raw["pi"], origins, names)
     rows.append((f"post: output checks, rank and sample ego + {n} neighbours", _time(post, args.reps)))
+    with numpy_forms():
+        rows.append((f"post: output checks, rank and sample ego + {n} neighbours, NumPy forms", _time(post, args.reps)))
     cells_n = [len(h[0]) for h in history if h]
     print(f"config {cfg.name}, frames from {args.data or 'procedural drive'}: sweep {len(frame.lidar)} points, "
           f"image {frame.image.shape}, {int(np.mean(cells_n))} cells per frame; {len(os.sched_getaffinity(0))} cores, "

@@ -62,8 +62,15 @@ def targets_table(report: dict) -> str:
     if ours:
         ms = [r["end_to_end"]["preprocess_ms"] + r["end_to_end"]["postprocess_ms"] for r in ours]
         shares = [r["end_to_end"]["preprocess_share"] + r["end_to_end"]["postprocess_share"] for r in ours]
-        rows.append(f"| preprocessing + post-processing per tick | <= 1.5 ms | {min(ms):.2f} - {max(ms):.2f} ms | "
-                    f"{'yes' if max(ms) <= 1.5 else 'no'} |")
+        rows.append(f"| preprocessing + post-processing per tick, every case of the runtime | <= 1.5 ms | "
+                    f"{min(ms):.2f} - {max(ms):.2f} ms | {'yes' if max(ms) <= 1.5 else 'no'} |")
+        deployed = [b for b in (_best(results, v, int8_default=True) for v in ("no-seg", "ego-only", "full")) if b]
+        if deployed:
+            tick = {b["variant"]: b["end_to_end"]["preprocess_ms"] + b["end_to_end"]["postprocess_ms"] for b in deployed}
+            parts = ", ".join(f"{v} {t:.2f}" for v, t in tick.items())
+            rows.append(f"| the same, default INT8 bundles on their fastest engine (the full variant's post-processing "
+                        f"includes its class map) | <= 1.5 ms | {parts} ms | "
+                        f"{'yes' if max(tick.values()) <= 1.5 else 'no (' + ', '.join(v for v, t in tick.items() if t > 1.5) + ')'} |")
         rows.append(f"| preprocessing + post-processing share of end-to-end time | <= 10 % | {100 * min(shares):.1f} - "
                     f"{100 * max(shares):.1f} % | {'yes' if max(shares) <= 0.10 else 'no'} |")
     return "\n".join(rows)
@@ -199,8 +206,9 @@ def main() -> None:
         "`benchmarks/fps.png`). Where the time goes and what was tried: `benchmarks/PROFILE.md`.",
         "",
         f"Machine: {cpu['model']}, {cpu['logical_cpus']} logical CPUs, flags: {', '.join(cpu['flags']) or 'none'}; "
-        f"clock {m.get('clock_ghz')} GHz ({m.get('clock_source')}); the tick's BEV binning, image "
-        f"normalisation and class map ran {m.get('tick_kernels', 'numpy')} (`plop_runtime.native`). "
+        f"clock {m.get('clock_ghz')} GHz ({m.get('clock_source')}); the tick's loops (sweep cells, BEV "
+        f"binning, image normalisation, track windows, output checks and ranking, class map) ran "
+        f"{m.get('tick_kernels', 'numpy')} (`plop_runtime.native`). "
         f"Settings: {s['threads']} threads pinned to cores {s['cores']}, warm-up {s['warmup']} s, "
         f"{s['duration']} s measured per case and mode in {s.get('repeats', 1)} alternating windows "
         f"(end to end, engine only, end to end, ...; FPS = median of the windows, spread = min-max), "

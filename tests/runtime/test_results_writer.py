@@ -54,3 +54,21 @@ def test_capped_section_names_the_cpus_of_its_own_cap():
     assert "AVX2 only" in w.cap_description("AVX2") and w.cap_calibration("AVX2") == ""
     assert "AVX-512" not in w.cap_description("AVX2_VNNI").split("but")[0]
     assert w.cap_description("SSE41") == "a CPU whose best ISA is SSE41"
+
+
+def test_tick_target_is_given_per_deployed_variant_beside_every_case():
+    w = _writer()
+
+    def case(variant, precision, engine, fps, pre, post):
+        return {"engine": engine, "variant": variant, "precision": precision, "quantization": {"activation_type": "quint8"},
+                "end_to_end": {"fps": fps, "preprocess_ms": pre, "postprocess_ms": post, "preprocess_share": 0.02,
+                               "postprocess_share": 0.01}}
+
+    report = {"results": [case("no-seg", "int8", "openvino", 60.0, 1.1, 0.2), case("no-seg", "int8", "onnxruntime", 15.0, 1.9, 0.4),
+                          case("ego-only", "int8", "openvino", 66.0, 1.0, 0.1), case("full", "int8", "openvino", 38.0, 1.3, 0.5),
+                          case("no-seg", "fp32", "openvino", 5.0, 1.8, 0.4)]}
+    rows = {line.split(" | ")[0]: line for line in w.targets_table(report).splitlines()}
+    every = rows["| preprocessing + post-processing per tick, every case of the runtime"]
+    assert "1.10 - 2.30 ms" in every and every.endswith("| no |")
+    deployed = next(line for key, line in rows.items() if key.startswith("| the same, default INT8"))
+    assert "no-seg 1.30, ego-only 1.10, full 1.80 ms" in deployed and deployed.endswith("| no (full) |")
