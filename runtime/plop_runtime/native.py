@@ -2,7 +2,8 @@
 
 ``kernels`` is the extension module, or None where it was not built (no C compiler at install time:
 ``runtime/setup.py`` makes it optional); the sweep's capture cells, the BEV re-binning, the image
-normalisation and the class map's argmax then run their NumPy forms, which give the same bits. ``TICK_KERNELS`` says which ("compiled" or "numpy") for
+normalisation, the track windows, the output checks and ranking and the class map's argmax then run
+their NumPy forms, which give the same bits. ``TICK_KERNELS`` says which ("compiled" or "numpy") for
 reports; tests set ``kernels = None`` to run the NumPy forms.
 """
 
