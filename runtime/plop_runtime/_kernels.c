@@ -103,13 +103,15 @@ typedef struct {
 } Bin;
 
 /* A C-contiguous buffer of items of one of the struct kinds in `kinds` (e.g. "lq" for int64), of
- * `itemsize` bytes (0: any size, e.g. "fd" for float32 or float64): arguments whose type the
- * kernel reads are checked here, not trusted. */
+ * `itemsize` bytes (0: any size, e.g. "fd" for float32 or float64), native byte order: used where a
+ * kernel takes more than one type (the sweep) or items out of a tuple (the track frames). The other
+ * buffers are checked for size only; their Python callers build them with the dtypes documented above. */
 static int typed(PyObject *obj, Py_buffer *b, const char *kinds, Py_ssize_t itemsize, const char *func, const char *name) {
     if (PyObject_GetBuffer(obj, b, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return 0;
     const char *f = b->format ? b->format : "B";
-    if (*f == '<' || *f == '=' || *f == '@')
+    const int little = PY_LITTLE_ENDIAN;
+    if (*f == '=' || *f == '@' || (*f == '<' && little) || (*f == '>' && !little))
         f++;
     if ((itemsize && b->itemsize != itemsize) || strlen(f) != 1 || !strchr(kinds, *f)) {
         PyErr_Format(PyExc_ValueError, "_kernels.%s: %s must be C-contiguous %zd-byte '%s' items, got format '%s'",
@@ -413,7 +415,7 @@ static PyObject *lookup(PyObject *self, PyObject *args) {
             PyErr_SetString(PyExc_ValueError, "_kernels.lookup: frames must be (slot, ids, world) tuples");
             goto done;
         }
-        const Py_ssize_t slot = PyLong_AsSsize_t(PyTuple_GET_ITEM(item, 0));
+        const Py_ssize_t slot = PyNumber_AsSsize_t(PyTuple_GET_ITEM(item, 0), PyExc_OverflowError);
         if (slot == -1 && PyErr_Occurred())
             goto done;
         if (slot < 0 || slot >= length) {
@@ -437,6 +439,9 @@ static PyObject *lookup(PyObject *self, PyObject *args) {
         const int64_t *have = fid.buf;
         const double *w = world.buf;
         for (Py_ssize_t i = 0; i < n; i++) {
+            /* The frame's column is replaced whole (a second frame of the same tick wins), as in NumPy. */
+            pos[2 * (i * length + slot)] = pos[2 * (i * length + slot) + 1] = 0.0;
+            seen[i * length + slot] = 0;
             /* np.searchsorted's left insertion point; the ids are unique, so a hit is the one row. */
             Py_ssize_t lo = 0, hi = m;
             while (lo < hi) {
@@ -696,11 +701,12 @@ done:
     return result;
 }
 
-/* The argmax loops are built for AVX-512 (x86-64-v4, GCC 11 and later), AVX2 and baseline x86-64,
+/* The argmax loops are built for AVX-512 (x86-64-v4: target_clones takes arch= from GCC 12), AVX2 and
+ * baseline x86-64,
  * and the loader picks one (GCC / clang target_clones): at 7 x 224 x 400 the baseline build's
  * compare-and-select over float and uint8 lanes runs 1.8 ms, the AVX2 one 0.25, the AVX-512 one 0.19.
  * Compare and select are exact in each. */
-#if defined(__x86_64__) && !defined(__clang__) && defined(__GNUC__) && __GNUC__ >= 11
+#if defined(__x86_64__) && !defined(__clang__) && defined(__GNUC__) && __GNUC__ >= 12
 #define CLONES __attribute__((target_clones("arch=x86-64-v4", "avx2", "default")))
 #elif defined(__x86_64__) && (defined(__clang__) ? __clang_major__ >= 14 : defined(__GNUC__))
 #define CLONES __attribute__((target_clones("avx2", "default")))

@@ -188,7 +188,8 @@ def _cells_compiled(pts: np.ndarray, boxes: np.ndarray, cls: np.ndarray, state: 
     arithmetic, from NumPy's cosine and sine of the yaw (computed here, as box_points does).
     """
     x0, y0, nx, ny = _capture_grid(config)
-    if pts.dtype not in (np.float32, np.float64) or not pts.dtype.isnative or not pts.flags.c_contiguous:
+    if (pts.dtype not in (np.float32, np.float64) or not pts.dtype.isnative or not pts.flags.c_contiguous
+            or not pts.flags.aligned):
         pts = np.ascontiguousarray(pts, np.float64)  # (P, 3 | 4), exact for float32 and integer sweeps
     rows = np.empty((nx * ny, 6), np.float64)  # (G, 6) at most every capture cell
     codes = np.empty((nx * ny, 2), np.int8)

@@ -45,7 +45,7 @@ def check_outputs(coef: np.ndarray, sigma: np.ndarray, pi: np.ndarray) -> tuple[
     SIMD reductions, and per-agent detail is computed only when one fails.
     """
     a = pi.shape[0]
-    if a and _compiled(coef, sigma, pi) and pi.ndim == 2 and pi.shape[1]:
+    if a and _compiled(coef, sigma, pi) and pi.ndim == 2 and pi.shape[1] and coef.size and sigma.size:
         # The fast path compiled: one pass, the same decision as the reductions below (same sums).
         if native.kernels.check(coef, sigma, pi, pi.shape[1], PI_TOLERANCE):
             return np.zeros(a, bool), []
@@ -244,7 +244,7 @@ class OutputDecoder:
         float32 outputs, NumPy otherwise, the same bits either way.
         """
         origins = np.asarray(origins, np.float64)
-        if _compiled(coef, sigma, pi) and coef.ndim == 4 and coef.shape[2] == 2 and sigma.ndim == 4:
+        if _compiled(coef, sigma, pi) and coef.ndim == 4 and coef.shape[2] == 2 and sigma.ndim == 4 and coef.shape[1]:
             a, k, _, d = coef.shape
             t = self._basis_t.shape[1]
             if sigma.shape == (a, k, 2, t) and pi.shape == (a, k) and origins.shape == (a, 2) and d == self._basis_t.shape[0]:

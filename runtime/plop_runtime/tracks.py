@@ -214,10 +214,10 @@ def _fill_compiled(xy: np.ndarray, known: np.ndarray, current_tick: int, first_t
     world_to_ego. Returns the window in the current ego frame (n, L, 2) and the gap count.
     """
     length = known.shape[1]
-    pose = np.asarray(current_pose, np.float64)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
+    pose = np.asarray(current_pose)
+    c, s = np.cos(pose[2]), np.sin(pose[2])  # in the pose's own dtype, as world_to_ego takes them
     out = np.empty(xy.shape)
-    first_slot = first_tick - (current_tick - length + 1)  # steps before it are warm-up
+    first_slot = int(first_tick - (current_tick - length + 1))  # steps before it are warm-up
     gaps = native.kernels.tracks(xy, known, length, config.gap_fill == "linear", first_slot, float(c), float(s),
                                  float(pose[0]), float(pose[1]), out)
     return out, gaps

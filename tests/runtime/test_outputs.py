@@ -247,3 +247,15 @@ def test_output_check_fast_path_flags_what_numpy_flags(tick_kernels):
         arrays[field][index] = value
         bad, problems = check_outputs(arrays["coef"], arrays["sigma"], arrays["pi"])
         assert bad.tolist() == [i == index[0] for i in range(4)] and message in problems[0]
+
+
+def test_decode_without_modes_and_check_without_coefficients_agree_in_both_forms(tick_kernels):
+    dec = OutputDecoder(T, DT, D)
+    coef, sigma, pi = np.zeros((2, 0, 2, D), np.float32), np.zeros((2, 0, 2, T), np.float32), np.zeros((2, 0), np.float32)
+    got = dec.decode(coef, sigma, pi, np.zeros((2, 2)))
+    assert [g.shape for g in got] == [(2, 0, 2, D), (2, 0), (2, 0, T, 2), (2, 0, T, 2)]
+    from plop_runtime.outputs import check_outputs
+
+    with pytest.raises(ValueError):  # no coefficients to check: NumPy's reductions refuse, the compiled form too
+        check_outputs(np.zeros((1, K, 2, 0), np.float32), np.ones((1, K, 2, T), np.float32),
+                      np.full((1, K), 1 / K, np.float32))

@@ -123,5 +123,30 @@ def test_lookup_kernel_checks_its_frames():
         native.kernels.lookup(ids, ((4, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
     with pytest.raises(ValueError, match=r"\(M, 2\)"):
         native.kernels.lookup(ids, ((0, np.array([1], np.int64), np.zeros((2, 2))),), xy, known)
-    native.kernels.lookup(ids, ((2, np.array([0, 1, 5], np.int64), np.arange(6.0).reshape(3, 2)),), xy, known)
+    native.kernels.lookup(ids, ((np.int64(2), np.array([0, 1, 5], np.int64), np.arange(6.0).reshape(3, 2)),), xy, known)
     assert known.tolist() == [[False, False, True, False]] and xy[0, 2].tolist() == [2.0, 3.0]
+    with pytest.raises(TypeError):
+        native.kernels.lookup(ids, ((2.0, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
+
+
+def test_track_windows_agree_on_odd_inputs_in_both_forms(tick_kernels, monkeypatch):
+    """NumPy integer ticks, a float32 pose (its cosine in float32, as world_to_ego takes it) and two
+    frames of one tick (the later one's column wins): the compiled window does what the NumPy one does."""
+    from plop_runtime import native
+    from plop_runtime.tracks import encode_ego_past
+
+    cfg = PLOPConfig.preset("tiny")
+    det = lambda ids: Detections(np.array(ids), np.ones(len(ids), np.int64), np.ones(len(ids), np.int64),  # noqa: E731
+                                 np.array([[3.0 * i, 1.0, 0.0, 4.0, 2.0] for i in ids]))
+    frames = [TrackFrame.from_detections(det([1, 2]), np.zeros(3), 18), TrackFrame.from_detections(det([1]), np.zeros(3), 19),
+              TrackFrame.from_detections(det([2]), np.zeros(3), 19), TrackFrame.from_detections(det([1, 2]), np.zeros(3), 20)]
+    pose32 = np.array([0.5, -0.25, 0.3], np.float32)
+    ego_ticks, ego_poses = np.array([17, 19, 20]), np.array([[0.0, 0.0, 0.1], [1.0, 0.2, 0.2], [2.0, 0.3, 0.3]])
+    results = []
+    for form in ("compiled", "numpy"):
+        if form == "numpy":
+            monkeypatch.setattr(native, "kernels", None)
+        nbr, gaps = encode_nbr_past(frames, np.array([1, 2]), np.int64(20), np.int64(0), pose32, cfg)
+        ego, ego_gaps = encode_ego_past(ego_ticks, ego_poses, pose32, np.int64(20), 0, cfg)
+        results.append((nbr.tobytes(), gaps, ego.tobytes(), ego_gaps))
+    assert results[0] == results[1]
