@@ -74,11 +74,7 @@ def in_loop(args: argparse.Namespace) -> None:
         fn = getattr(owner, name)
 
         def wrapper(*a, **k):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                timings[name].append(time.perf_counter() - t0)
+            return _timed_call(timings, name, fn, *a, **k)
         setattr(owner, name, staticmethod(wrapper) if static else wrapper)
 
     for name in ("checked_frame", "clean_detections", "frame_cells", "resize_image", "normalise_image", "render_stack",

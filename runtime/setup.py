@@ -1,7 +1,8 @@
-"""The compiled tick loops: BEV cells and binning, normalisation, class map (the rest: pyproject.toml).
+"""The compiled tick loops: BEV cells and binning, normalisation, track windows, output checks and
+ranking, class map (the rest: pyproject.toml).
 
 ``optional=True``: where no C compiler is available the package still installs and runs the NumPy
-forms (bit-identical, 0.4-0.5 ms a tick slower at the paper preset; ``plop_runtime.native.TICK_KERNELS``
+forms (bit-identical, about 0.9 ms a tick slower at the paper preset; ``plop_runtime.native.TICK_KERNELS``
 says which runs and ``plop-bench`` reports it).
 """
 

@@ -404,7 +404,7 @@ def run_bench(settings: BenchSettings, progress: bool = True) -> dict[str, Any]:
     return {"format": "plop-bench", "version": 2,
             "machine": {"cpu": cpu_info(), "memory_gib": memory_total_gib(), "clock_ghz": clock,
                         "clock_source": clock_source, "load_average_end": load_average(),
-                        # the tick's BEV cells and binning, normalisation and class map: compiled (_kernels.c) or NumPy
+                        # the tick's loops (plop_runtime/native.py lists them): compiled (_kernels.c) or NumPy
                         "tick_kernels": native.TICK_KERNELS},
             "versions": library_versions(), "settings": asdict(settings), "results": results,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -262,7 +262,7 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     fraction of the per-frame NumPy call overhead (about 20 calls per frame before).
 
     The binning runs compiled (``plop_runtime/_kernels.c``, the same float64 operations cell by
-    cell: 0.18 ms at the paper preset where the NumPy form takes 0.57) where the package was built
+    cell: 0.11 ms at the paper preset, zero fill included, where the NumPy form takes 0.50) where the package was built
     with a C compiler, in NumPy otherwise (:data:`plop_runtime.native.TICK_KERNELS` says which).
     Both give the same bits.
     """
