@@ -5,8 +5,10 @@
 # PyTorch eager FP32, torch.compile BF16 (dynamic neighbour axis, warmed until it stops
 # recompiling) and PT2E INT8 + torch.compile of the same checkpoint in the same run. Every case is
 # measured in 3 alternating windows (median and spread), with the kernels that ran, the roofline
-# fraction and the load average. Writes benchmarks/RESULTS.md, benchmarks/results.json and
-# benchmarks/fps.png; everything it builds goes under WORK_DIR/paper.
+# fraction and the load average; then each default INT8 bundle's convolutions timed alone against the
+# same ones in the graph (benchmarks/conv_ceiling.py: is the engine the limit?). Writes
+# benchmarks/RESULTS.md, benchmarks/results.json, benchmarks/ceiling.json and benchmarks/fps.png;
+# everything it builds goes under WORK_DIR/paper.
 #
 #   benchmarks/run_paper.sh [WORK_DIR]      (after `make all`, which makes WORK_DIR/data)
 #
@@ -79,6 +81,14 @@ if [ -f "$PAPER/bundles/no-seg-int8/plop.json" ] && [ "${NOAMX:-1}" = "1" ]; the
         --torch-peers torch-compile-bf16,torch-pt2e-int8 --max-isa AVX512_CORE_BF16 --json benchmarks/results_noamx.json
     capped=(--capped benchmarks/results_noamx.json)
 fi
+ceiling=()
+if [ ${#int8_default[@]} -gt 0 ] && [ "${CEILING:-1}" = "1" ]; then
+    # Is the engine the limit? Each INT8 convolution cut out and timed alone against the same one in the graph
+    # (about 10 s a bundle; CEILING=0 skips it).
+    echo "=== the default INT8 bundles' convolutions, in the graph and alone (benchmarks/conv_ceiling.py)"
+    "$BIN/python" benchmarks/conv_ceiling.py "${int8_default[@]}" --data "$PDATA" --json benchmarks/ceiling.json > /dev/null
+    ceiling=(--ceiling benchmarks/ceiling.json)
+fi
 echo "=== load after: $(cut -d' ' -f1-3 /proc/loadavg)"
 "$BIN/python" benchmarks/write_results.py benchmarks/results.json --auto benchmarks/results_auto.json \
-    --recipes benchmarks/recipes.json --out benchmarks/RESULTS.md --command "benchmarks/run_paper.sh $WORK" "${capped[@]}"
+    --recipes benchmarks/recipes.json --out benchmarks/RESULTS.md --command "benchmarks/run_paper.sh $WORK" "${capped[@]}" "${ceiling[@]}"

@@ -158,6 +158,40 @@ def recipes_table(recipes: dict) -> str:
 
 
 # oneDNN ISA caps (ONEDNN_MAX_CPU_ISA names) -> the CPUs whose kernels a capped run stands for.
+def ceiling_table(ceiling: dict, report: dict) -> str:
+    """Each default INT8 bundle's convolutions in the graph against the same convolutions alone
+    (benchmarks/conv_ceiling.py), beside the engine time each FPS / PT2E target leaves in this run."""
+    goals = {variant: goal for _, variant, goal in TARGETS}
+    rows = ["| bundle | engine p50, this run | engine budget: FPS goal | engine budget: 1.5x PT2E | convolutions in "
+            "the graph | the same alone | graph / alone | in the graph, G MAC/s (of nominal peak) | fastest alone, "
+            "G MAC/s (of nominal peak) | all convolutions at the fastest rate | other layers |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    results = report.get("results", [])
+    for c in ceiling.get("reports", []):
+        s, peak, variant = c["summary"], c["peak_macs_per_s"], c.get("variant")
+        case = next((r for r in results if Path(r.get("bundle", "")).name == Path(c.get("bundle", "?")).name
+                     and r["engine"] == "openvino"
+                     and "end_to_end" in r), None)
+        pt2e = next((r for r in results if r["engine"] == "torch-pt2e-int8" and r.get("variant") == variant
+                     and "end_to_end" in r), None)
+        engine = budget = budget_pt2e = "-"
+        if case is not None:
+            e2e = case["end_to_end"]
+            tick = e2e["preprocess_ms"] + e2e["postprocess_ms"]
+            engine = f"{case['engine_only']['p50_ms']:.2f} ms" if "engine_only" in case else "-"
+            if variant in goals:
+                budget = f"{1e3 / goals[variant] - tick:.2f} ms ({goals[variant]:.0f} FPS - {tick:.2f} tick)"
+            if pt2e is not None:
+                budget_pt2e = f"{1e3 / (1.5 * pt2e['end_to_end']['fps']) - tick:.2f} ms"
+        rows.append(
+            f"| {variant} ({Path(c.get('bundle', '?')).name}) | {engine} | {budget} | {budget_pt2e} "
+            f"| {s['graph_ms']:.2f} ms | {s['alone_ms']:.2f} ms | {s['graph_ms'] / s['alone_ms']:.2f} "
+            f"| {s['macs'] / s['graph_ms'] / 1e6:.0f} ({s['macs'] / s['graph_ms'] * 1e3 / peak:.0%}) "
+            f"| {s['best_alone_gmacs']:.0f} ({s['best_alone_gmacs'] * 1e9 / peak:.0%}, {s['best_alone']}) "
+            f"| {s['floor_ms_at_best_rate']:.2f} ms | {s['graph_layers_ms'] - s['graph_ms']:.2f} ms |")
+    return "\n".join(rows)
+
+
 CAP_CPUS = {
     "AVX512_CORE_BF16": "a CPU with AVX-512 VNNI and BF16 but no AMX, such as an AMD EPYC (Zen 4)",
     "AVX512_CORE_VNNI": "a CPU with AVX-512 VNNI but no BF16 or AMX, such as an Intel Xeon of the Cascade Lake or Ice Lake generation",
@@ -188,6 +222,7 @@ def main() -> None:
     p.add_argument("--command", required=True, help="the command that produced the report")
     p.add_argument("--auto", default=None, help="plop-bench report of --engine auto")
     p.add_argument("--recipes", default=None, help="benchmarks/recipes.py report (recipe x engine x ISA)")
+    p.add_argument("--ceiling", default=None, help="benchmarks/conv_ceiling.py report of the same run's INT8 bundles")
     p.add_argument("--capped", default=None, help="plop-bench report of the same bundles run with --max-isa (a CPU "
                                                   "without AMX, emulated by capping oneDNN on this one)")
     args = p.parse_args()
@@ -251,6 +286,18 @@ def main() -> None:
         text += ["## engine=\"auto\"", "", auto_table(json.loads(Path(args.auto).read_text())), ""]
     if args.recipes and Path(args.recipes).is_file():
         text += ["## INT8 recipes: recipe x engine x ISA", "", recipes_table(json.loads(Path(args.recipes).read_text())), ""]
+    if args.ceiling and Path(args.ceiling).is_file():
+        ceiling = json.loads(Path(args.ceiling).read_text())
+        text += ["## Is the engine the limit? Each convolution alone", "",
+                 f"Measured {ceiling['created']} by `{ceiling['command']}`, after the cases above: every quantised "
+                 "convolution of the default INT8 bundles cut out of the graph with its own weights and "
+                 "quantisation parameters and timed alone in OpenVINO (input and weights hot, nothing before or after "
+                 "it), in rounds alternating with the whole graph; both sides are OpenVINO's per-layer counters "
+                 "(PERF_COUNT, which make small layers slower than in an unprofiled call). Graph / alone near 1: "
+                 "the graph costs its convolutions nothing; what is left is the kernel at each shape. The engine "
+                 "budgets are what a target leaves for the engine after this run's tick (pre + post) of the same "
+                 "case: 1000 / goal FPS - tick, and for 1.5x PT2E, the PT2E peer's end-to-end time / 1.5 - tick.", "",
+                 ceiling_table(ceiling, report), ""]
     if args.capped and Path(args.capped).is_file():
         capped = json.loads(Path(args.capped).read_text())
         cap = capped["machine"]["cpu"].get("isa_cap") or "?"

@@ -72,3 +72,24 @@ def test_tick_target_is_given_per_deployed_variant_beside_every_case():
     assert "1.10 - 2.30 ms" in every and every.endswith("| no |")
     deployed = next(line for key, line in rows.items() if key.startswith("| the same, default INT8"))
     assert "no-seg 1.30, ego-only 1.10, full 1.80 ms" in deployed and deployed.endswith("| no (full) |")
+
+
+def _ceiling_report(bundle: str, variant: str) -> dict:
+    return {"bundle": bundle, "variant": variant, "peak_macs_per_s": 5.0e12,
+            "summary": {"graph_ms": 12.0, "alone_ms": 12.5, "macs": 27.0e9, "best_alone": "/stages.2.0/Conv",
+                        "best_alone_gmacs": 3000.0, "floor_ms_at_best_rate": 9.0, "graph_layers_ms": 14.5}}
+
+
+def test_ceiling_rows_give_the_engine_budget_each_target_leaves_after_the_same_cases_tick():
+    w = _writer()
+    ours = {"engine": "openvino", "variant": "ego-only", "precision": "int8", "bundle": "/abs/work/paper/bundles/ego-only-int8",
+            "end_to_end": {"fps": 62.0, "preprocess_ms": 1.0, "postprocess_ms": 0.5}, "engine_only": {"fps": 70.0, "p50_ms": 14.0}}
+    pt2e = {"engine": "torch-pt2e-int8", "variant": "ego-only", "precision": "int8-pt2e", "end_to_end": {"fps": 40.0}}
+    ceiling = {"reports": [_ceiling_report("work/paper/bundles/ego-only-int8", "ego-only"),
+                           _ceiling_report("elsewhere/no-seg-int8", "no-seg")]}
+    rows = w.ceiling_table(ceiling, {"results": [ours, pt2e]}).splitlines()[2:]
+    ego, other = rows
+    # 70 FPS leaves 1000 / 70 - 1.5 = 12.79 ms; 1.5x a 40 FPS PT2E leaves 1000 / 60 - 1.5 = 15.17 ms.
+    assert "| 14.00 ms | 12.79 ms (70 FPS - 1.50 tick) | 15.17 ms |" in ego
+    assert "| 12.00 ms | 12.50 ms | 0.96 |" in ego and "| 2250 (45%) |" in ego and "| 2.50 ms |" in ego
+    assert other.startswith("| no-seg (no-seg-int8) | - | - | - |")  # no case of that bundle in the run
