@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="symmetric activation ranges (zero point 0 / 128); default asymmetric")
     p.add_argument("--heads", choices=HEAD_POLICIES, default="measure",
                    help="output heads in float, int8, or measure both and choose (default)")
+    p.add_argument("--all-heads", action="store_true",
+                   help="keep the PyTorch form of the ego heads (all four command heads run, a one-hot picks one); "
+                        "by default only the commanded head runs (ONNX If), 0.6-0.8 ms less per inference at the "
+                        "paper preset")
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
     p.add_argument("--exporter", choices=EXPORTERS, default="torchscript")
     p.add_argument("--max-accuracy-loss", type=float, default=2.0, metavar="PCT",
@@ -86,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             max_accuracy_loss=args.max_accuracy_loss / 100.0,
             min_top_mode_agreement=args.min_top_mode_agreement / 100.0, tensorrt=args.tensorrt,
             tensorrt_precision=args.tensorrt_precision, progress=not args.quiet,
-            sign_key=args.sign)
+            sign_key=args.sign, select_head=not args.all_heads)
     except PlopError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -18,6 +18,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
+import onnx
+
 from plop_deploy.model import PLOP
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import CheckpointError, DataError, ExportError
@@ -25,6 +27,7 @@ from plop_runtime.samples import check_sample_config, config_sample_key
 
 from . import bundle as bundle_stage
 from . import onnx_export, quantize as quant_stage, tensorrt as trt_stage, verify
+from .head_select import select_ego_head
 from .prune import prune
 from .verify import SampleSource
 
@@ -57,6 +60,23 @@ class _Stages:
 def _size(path: Path) -> str:
     n = path.stat().st_size
     return f"{n / 1e6:.2f} MB" if n >= 1e5 else f"{n / 1e3:.1f} kB"
+
+
+def _select_head(path: Path, out: Path, enabled: bool) -> tuple[Path, dict[str, Any]]:
+    """(the graph to ship, what was done): ``path`` rewritten so only the commanded ego head runs
+    (:func:`plop_export.head_select.select_ego_head`) and saved at ``out``, or ``path`` itself
+    when disabled or when the graph has no per-command heads to select from."""
+    if not enabled:
+        return path, {"applied": False, "reason": "disabled (--all-heads)"}
+    model = onnx.load(str(path))
+    selected, info = select_ego_head(model)
+    if not info.applied:
+        log.info("ego head selection not applied: %s", info.reason)
+        return path, info.to_dict()
+    onnx.save_model(selected, str(out))
+    log.info("ego head selection: the commanded head alone runs (%d heads, %s nodes each)", info.commands,
+             "/".join(map(str, info.nodes_per_head)))
+    return out, info.to_dict()
 
 
 def load_source(checkpoint: str | Path | PLOP) -> tuple[PLOP, dict[str, Any]]:
@@ -125,7 +145,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
                   opset: int = onnx_export.DEFAULT_OPSET, exporter: str = "torchscript",
                   max_accuracy_loss: float = 0.02, min_top_mode_agreement: float = verify.MIN_TOP_MODE_AGREEMENT,
                   tensorrt: bool = False, tensorrt_precision: str | None = None, progress: bool = True,
-                  sign_key: Any = None) -> Path:
+                  sign_key: Any = None, select_head: bool = True) -> Path:
     """Export ``checkpoint`` to a deployment bundle folder ``out``; returns the folder.
 
     variant / keep: "full" | "no-seg" | "ego-only" or a custom list of outputs (default full).
@@ -137,6 +157,8 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
     manifest says so. max_accuracy_loss: relative minADE / confADE loss allowed (0.02 = 2 %);
     min_top_mode_agreement: share of agents whose top mode must not change (0.97).
     sign_key: Ed25519 private key (PEM path) to sign the bundle with (plop.sig; see plop_runtime.signing).
+    select_head: ship the graph in which only the commanded ego head runs (plop_export.head_select;
+    recorded in reports.ego_head_selection); False keeps the one-hot over all four heads.
     tensorrt: also build a TensorRT plan where an NVIDIA GPU is present, shipped in the bundle
     (files.tensorrt_plan, hashed; see plop_export.tensorrt); tensorrt_precision: its precision,
     default the bundle's own (fp32 or int8), or tf32 / fp16 / bf16 for an FP32 bundle.
@@ -200,13 +222,18 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
             onnx_export.export_onnx(pruned, fp32_path, export_cfg)
             log.info("wrote %s (%s, opset %d, %s exporter)", fp32_path.name, _size(fp32_path), opset, exporter)
 
+        # The graph the FP32 bundle ships: only the commanded ego head runs (head_select). Quantisation
+        # reads the plain graph (its calibration and node choices know nothing of If bodies) and the
+        # quantised graph gets the same rewrite; each shipped graph is the one verified below.
+        fp32_ship, head_selection = _select_head(fp32_path, work / "model.fp32.select.onnx", select_head)
         with stages.stage("FP32 parity"):
             feeds, cases = verify.parity_feeds(pruned, held_out, count=parity_samples)
-            parity_fp32 = verify.check_parity(pruned, fp32_path, feeds, precision="fp32", cases=cases)
+            parity_fp32 = verify.check_parity(pruned, fp32_ship, feeds, precision="fp32", cases=cases)
             log.info("%s", parity_fp32.table())
-        reports: dict[str, Any] = {"prune": pruned.report.to_dict(), "parity": {"fp32": parity_fp32.to_dict()}}
+        reports: dict[str, Any] = {"prune": pruned.report.to_dict(), "parity": {"fp32": parity_fp32.to_dict()},
+                                   "ego_head_selection": head_selection}
 
-        final_path, quantization = fp32_path, None
+        final_path, quantization = fp32_ship, None
         if quant_cfg is not None:
             with stages.stage(f"INT8 quantisation ({recipe})"):
                 int8_path = work / "model.int8.onnx"
@@ -216,10 +243,11 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
                     score = quant_stage.output_error(fp32_path, eval_feeds)
                 result = quant_stage.quantize(fp32_path, int8_path, quant_cfg, calib=calib, score=score, progress=progress)
                 quantization = result.to_dict()
-                final_path = int8_path
+                final_path, reports["ego_head_selection"] = _select_head(int8_path, work / "model.int8.select.onnx",
+                                                                         select_head)
                 log.info("wrote %s (%s, from %s fp32); %d nodes kept in float; heads: %s", int8_path.name,
                          _size(int8_path), _size(fp32_path), len(result.nodes_excluded), result.head_decision)
-                parity_int8 = verify.check_parity(pruned, int8_path, feeds, precision="int8", cases=cases)
+                parity_int8 = verify.check_parity(pruned, final_path, feeds, precision="int8", cases=cases)
                 reports["parity"]["int8"] = parity_int8.to_dict()
                 log.info("%s", parity_int8.table())
 
