@@ -234,6 +234,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
                                    "ego_head_selection": head_selection}
 
         final_path, quantization = fp32_ship, None
+        plain_path = fp32_path  # the same graph with the one-hot over all heads (the TensorRT plan's source)
         if quant_cfg is not None:
             with stages.stage(f"INT8 quantisation ({recipe})"):
                 int8_path = work / "model.int8.onnx"
@@ -243,6 +244,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
                     score = quant_stage.output_error(fp32_path, eval_feeds)
                 result = quant_stage.quantize(fp32_path, int8_path, quant_cfg, calib=calib, score=score, progress=progress)
                 quantization = result.to_dict()
+                plain_path = int8_path
                 final_path, reports["ego_head_selection"] = _select_head(int8_path, work / "model.int8.select.onnx",
                                                                          select_head)
                 log.info("wrote %s (%s, from %s fp32); %d nodes kept in float; heads: %s", int8_path.name,
@@ -283,7 +285,9 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
         extra_files, plan_info = {}, None
         if tensorrt:
             with stages.stage("TensorRT"):
-                plan = trt_stage.build_plan_file(final_path, work, config=config, inputs=pruned.inputs,
+                # From the one-hot form: the same function, and TensorRT's support of ONNX If on the
+                # head selection is not verified here (no GPU); on a GPU the heads cost next to nothing.
+                plan = trt_stage.build_plan_file(plain_path, work, config=config, inputs=pruned.inputs,
                                                  bundle_precision=precision, precision=tensorrt_precision)
                 reports["tensorrt"] = plan.to_dict()
                 if plan.built:
