@@ -125,6 +125,33 @@ def _branch(name: str, nodes: list[onnx.NodeProto], outputs: list[tuple[str, int
     return helper.make_graph(body, name, [], outs)
 
 
+def _toposort(nodes: list[onnx.NodeProto], needs: dict[int, set[str]], rank: dict[int, float]) -> list[onnx.NodeProto]:
+    """``nodes`` in an order where every node comes after the producers of ``needs[id(node)]``; ties
+    broken by ``rank`` (the original order), so an already sorted list comes back as it was."""
+    import heapq
+
+    producer = {o: i for i, n in enumerate(nodes) for o in n.output if o}
+    deps = [{producer[t] for t in needs[id(n)] if t in producer and producer[t] != i} for i, n in enumerate(nodes)]
+    users: list[list[int]] = [[] for _ in nodes]
+    for i, d in enumerate(deps):
+        for j in d:
+            users[j].append(i)
+    count = [len(d) for d in deps]
+    ready = [(rank[id(n)], i) for i, n in enumerate(nodes) if not count[i]]
+    heapq.heapify(ready)
+    ordered = []
+    while ready:
+        _, i = heapq.heappop(ready)
+        ordered.append(nodes[i])
+        for u in users[i]:
+            count[u] -= 1
+            if not count[u]:
+                heapq.heappush(ready, (rank[id(nodes[u])], u))
+    if len(ordered) != len(nodes):
+        raise ValueError("the graph has a cycle once the ego heads are selected")
+    return ordered
+
+
 def select_ego_head(model: onnx.ModelProto, command: str = "command") -> tuple[onnx.ModelProto, HeadSelection]:
     """``model`` with the commanded ego stack alone behind ``If`` nodes (see the module docstring).
 
@@ -191,15 +218,18 @@ def select_ego_head(model: onnx.ModelProto, command: str = "command") -> tuple[o
                 helper.make_node("And", [q + f"eq_{c}", q + "uniform"], [q + f"is_{c}"])]
     for n in pre + [node]:
         n.name = n.name or n.output[0]
-    # The selection goes right after the last kept node it reads, so the node list stays sorted.
-    reads = {i for m in moved for i in by_id[m].input} | {command}
-    deps = [order[id(producer[t])] for t in reads if t in producer and id(producer[t]) not in moved]
-    at = max(deps, default=-1)
+    # The selection reads (from the outer scope) every input of the nodes it holds; sort the new node
+    # list topologically on that, keeping the original order wherever the dependencies allow.
+    reads = {i for m in moved for i in by_id[m].input if i and i not in made_inside}
     kept = [n for n in graph.node if id(n) not in moved]
+    first_moved = min(order[m] for m in moved)
+    nodes = kept + pre + [node]
+    rank = {id(n): (order[id(n)] if id(n) in order else first_moved - 0.5) for n in nodes}
+    needs = {id(n): set(n.input) for n in nodes}
+    needs[id(node)] |= reads
     out = copy.deepcopy(model)
     del out.graph.node[:]
-    out.graph.node.extend([n for n in kept if order[id(n)] <= at] + pre + [node] +
-                          [n for n in kept if order[id(n)] > at])
+    out.graph.node.extend(_toposort(nodes, needs, rank))
     kept_names = {o for n in out.graph.node for o in n.output}
     keep_info = [v for v in out.graph.value_info if v.name in kept_names]
     del out.graph.value_info[:]

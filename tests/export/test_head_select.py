@@ -125,3 +125,23 @@ def test_the_exported_bundle_ships_the_selected_graph_and_says_so(tiny_model, tm
     assert not report_off["applied"] and "disabled" in report_off["reason"]
     assert _ifs(onnx.load(str(on / "model.onnx")).graph) == 4
     assert _ifs(onnx.load(str(off / "model.onnx")).graph) == 0
+
+
+def test_the_node_list_is_sorted_on_what_each_node_reads():
+    """The If reads outer-scope tensors its own inputs do not name; the sort honours them and keeps the
+    original order where it can."""
+    from plop_export.head_select import _toposort
+
+    a = helper.make_node("Relu", ["x"], ["a"], name="a")
+    b = helper.make_node("Relu", ["a"], ["b"], name="b")
+    c = helper.make_node("Relu", ["x"], ["c"], name="c")
+    sel = helper.make_node("Identity", ["x"], ["s"], name="sel")  # reads "b" from the outer scope
+    use = helper.make_node("Relu", ["s"], ["y"], name="use")
+    nodes = [use, a, sel, c, b]
+    needs = {id(n): set(n.input) for n in nodes}
+    needs[id(sel)] |= {"b"}
+    rank = {id(n): i for i, n in enumerate([a, sel, b, c, use])}
+    assert [n.name for n in _toposort(nodes, needs, rank)] == ["a", "b", "sel", "c", "use"]
+    needs[id(a)] |= {"y"}  # a cycle: a -> b -> sel -> use -> a
+    with pytest.raises(ValueError, match="cycle"):
+        _toposort(nodes, needs, rank)
