@@ -39,22 +39,15 @@ import onnx
 import onnx.utils
 from onnx import numpy_helper, shape_inference
 
-from plop_runtime.bench import PEAK_MACS_PER_CYCLE, kernel_kind, peak_macs
-from plop_runtime.bundle import load_bundle
-from plop_runtime.replay import load_frames
-from plop_runtime.stream import InputBuilder
-from plop_runtime.sysinfo import cpu_clock_ghz, cpu_info, load_average
+sys.path.insert(0, str(Path(__file__).parent))
+from profile_engine import drive_feeds  # noqa: E402
+
+from plop_runtime.bench import PEAK_MACS_PER_CYCLE, kernel_kind, peak_macs  # noqa: E402
+from plop_runtime.bundle import load_bundle  # noqa: E402
+from plop_runtime.replay import load_frames  # noqa: E402
+from plop_runtime.sysinfo import cpu_clock_ghz, cpu_info, load_average  # noqa: E402
 
 PASS_THROUGH = ("Relu", "Clip", "LeakyRelu")  # ops between a convolution and its requantisation
-
-
-def real_feeds(bundle, data: str | Path, frames: int = 40) -> dict[str, np.ndarray]:
-    """Feeds the runtime builds from the first ``frames`` frames of a drive log (a full history)."""
-    builder = InputBuilder(bundle.config, with_neighbours=bundle.has_neighbours)
-    for frame in load_frames(data)[:frames]:
-        builder.push(frame)
-    inputs = builder.build().copy()
-    return {name: inputs.feeds[name] for name in bundle.input_names}
 
 
 def static_model(model_bytes: bytes, feeds: dict[str, np.ndarray]) -> onnx.ModelProto:
@@ -105,7 +98,7 @@ def quantised_convs(model: onnx.ModelProto) -> list[dict[str, Any]]:
         dq = producer.get(node.input[0])
         if dq is None or dq.op_type != "DequantizeLinear":
             continue
-        out, tail = node.output[0], node
+        out = node.output[0]
         while True:
             nxt = consumers.get(out, [])
             if len(nxt) != 1:
@@ -115,7 +108,7 @@ def quantised_convs(model: onnx.ModelProto) -> list[dict[str, Any]]:
                 break
             if nxt[0].op_type not in PASS_THROUGH:
                 break
-            out, tail = nxt[0].output[0], nxt[0]
+            out = nxt[0].output[0]
         in_shape, out_shape = _shape(model, dq.input[0]), _shape(model, node.output[0])
         weight = producer.get(node.input[1])
         w_name = weight.input[0] if weight is not None and weight.op_type == "DequantizeLinear" else node.input[1]
@@ -216,7 +209,8 @@ def measure_model(model_bytes: bytes, feeds: dict[str, np.ndarray], runs: int = 
         conv["alone_ms"], conv["alone_primitive"] = next(iter(times.values())) if times else (None, None)
     layers_ms = float(np.median(whole.totals))
     clock, clock_basis = cpu_clock_ghz()
-    flags = sorted(cpu_info().get("flags", []))
+    cpu = cpu_info()
+    flags = sorted(cpu.get("flags", []))
     prim = next((c["graph_primitive"] for c in convs if c["graph_primitive"]), "")
     kind, basis = kernel_kind("openvino", {"conv_primitives": {prim: 1}} if prim else None, flags)
     peak = peak_macs(kind, threads, clock)
@@ -227,7 +221,7 @@ def measure_model(model_bytes: bytes, feeds: dict[str, np.ndarray], runs: int = 
     best_rate = best["macs"] / best["alone_ms"] * 1e3  # MAC/s
     macs = sum(c["macs"] for c in timed)
     return {
-        "threads": threads, "runs": per_round * rounds, "rounds": rounds, "openvino": ov.__version__, "cpu": cpu_info().get("model"), "flags": flags,
+        "threads": threads, "runs": per_round * rounds, "rounds": rounds, "openvino": ov.__version__, "cpu": cpu.get("model"), "flags": flags,
         "clock_ghz": clock, "clock_basis": clock_basis, "kind": kind, "kind_basis": basis,
         "peak_macs_per_s": peak, "peak_per_cycle_per_core": PEAK_MACS_PER_CYCLE[kind],
         "load_average": load_average(), "convolutions": convs,
@@ -245,7 +239,7 @@ def measure(bundle_path: str | Path, data: str | Path, runs: int = 20, threads: 
             progress=None, rounds: int = 5) -> dict[str, Any]:
     """:func:`measure_model` on a bundle's graph, fed from a drive log; see the module docstring."""
     bundle = load_bundle(bundle_path)
-    report = measure_model(bundle.model_bytes, real_feeds(bundle, data), runs, threads, progress, rounds)
+    report = measure_model(bundle.model_bytes, drive_feeds(bundle, load_frames(data, count=40)), runs, threads, progress, rounds)
     return {"bundle": str(bundle_path), "variant": bundle.variant} | report
 
 

@@ -24,10 +24,11 @@ import numpy as np
 import onnx
 
 sys.path.insert(0, str(Path(__file__).parent))
-from conv_ceiling import real_feeds  # noqa: E402
+from profile_engine import drive_feeds  # noqa: E402
 
 from plop_export.head_select import select_ego_head  # noqa: E402
 from plop_runtime.bundle import load_bundle  # noqa: E402
+from plop_runtime.replay import load_frames  # noqa: E402
 from plop_runtime.sysinfo import cpu_info, load_average  # noqa: E402
 
 
@@ -60,7 +61,7 @@ def _runner(engine: str, model_bytes: bytes, threads: int):
 def compare(bundle_path: str | Path, data: str | Path, engine: str = "openvino", calls: int = 200,
             threads: int = 2) -> dict:
     bundle = load_bundle(bundle_path)
-    feeds = real_feeds(bundle, data)
+    feeds = drive_feeds(bundle, load_frames(data, count=40))
     plain = onnx.load_from_string(bundle.model_bytes)
     selected, info = select_ego_head(plain)
     if not info.applied:

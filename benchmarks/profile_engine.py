@@ -25,7 +25,8 @@ from plop_runtime.replay import load_frames
 from plop_runtime.stream import InputBuilder
 
 
-def _feeds(bundle, frames):
+def drive_feeds(bundle, frames):
+    """The feeds the runtime's InputBuilder makes after pushing ``frames`` (its own copies)."""
     builder = InputBuilder(bundle.config, with_neighbours=bundle.has_neighbours)
     for frame in frames:
         builder.push(frame)
@@ -92,7 +93,7 @@ def main() -> None:
     frames = load_frames(args.data, count=40)
     for path in args.bundles:
         bundle = load_bundle(path)
-        feeds = _feeds(bundle, frames[:25])
+        feeds = drive_feeds(bundle, frames[:25])
         name = f"{bundle.config.name} {bundle.variant} {bundle.precision}"
         print(table(f"{name}, ONNX Runtime", profile_ort(bundle, feeds, args.runs, args.threads)))
         try:

@@ -157,7 +157,6 @@ def recipes_table(recipes: dict) -> str:
     return markdown(recipes)
 
 
-# oneDNN ISA caps (ONEDNN_MAX_CPU_ISA names) -> the CPUs whose kernels a capped run stands for.
 def ceiling_table(ceiling: dict, report: dict) -> str:
     """Each default INT8 bundle's convolutions in the graph against the same convolutions alone
     (benchmarks/conv_ceiling.py), beside the engine time each FPS / PT2E target leaves in this run."""
@@ -192,6 +191,7 @@ def ceiling_table(ceiling: dict, report: dict) -> str:
     return "\n".join(rows)
 
 
+# oneDNN ISA caps (ONEDNN_MAX_CPU_ISA names) -> the CPUs whose kernels a capped run stands for.
 CAP_CPUS = {
     "AVX512_CORE_BF16": "a CPU with AVX-512 VNNI and BF16 but no AMX, such as an AMD EPYC (Zen 4)",
     "AVX512_CORE_VNNI": "a CPU with AVX-512 VNNI but no BF16 or AMX, such as an Intel Xeon of the Cascade Lake or Ice Lake generation",

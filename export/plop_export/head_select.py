@@ -47,7 +47,7 @@ class HeadSelection:
 
 
 def _ancestors(starts: list[str], producer: dict[str, onnx.NodeProto], stop: set[str] = frozenset()) -> set[int]:
-    """Indices (into ``producer``'s node order, via id) of every node the tensors ``starts`` depend on."""
+    """``id()`` of every node the tensors ``starts`` depend on, not looking past the tensors in ``stop``."""
     seen: set[int] = set()
     stack = [s for s in starts if s not in stop]
     while stack:
@@ -60,8 +60,9 @@ def _ancestors(starts: list[str], producer: dict[str, onnx.NodeProto], stop: set
 
 
 def _find_stacks(graph: onnx.GraphProto, command: str):
-    """The (Einsum, Concat) pairs that select the commanded stack, and the one-hot tensor; or a reason."""
+    """((Einsum, Concat) pairs that select the commanded stack, number of commands), ""; or None, a reason."""
     producer = {o: n for n in graph.node for o in n.output}
+    by_id = {id(n): n for n in graph.node}
     einsums = []
     for node in graph.node:
         if node.op_type != "Einsum" or len(node.input) != 2:
@@ -72,7 +73,7 @@ def _find_stacks(graph: onnx.GraphProto, command: str):
         equal = producer.get(onehot.input[0])
         if equal is None or equal.op_type != "Equal":
             continue
-        if command not in {t for t in _ancestor_tensors([equal.output[0]], producer)}:
+        if not any(command in by_id[i].input for i in _ancestors([equal.output[0]], producer)):
             continue
         einsums.append((node, stacked))
     if not einsums:
@@ -84,22 +85,7 @@ def _find_stacks(graph: onnx.GraphProto, command: str):
     for _, concat in einsums:
         if any(producer.get(i) is None or producer[i].op_type != "Unsqueeze" for i in concat.input):
             return None, "a per-command head output is not an Unsqueeze into the stack"
-    return (einsums, onehots.pop(), counts.pop()), ""
-
-
-def _ancestor_tensors(starts: list[str], producer: dict[str, onnx.NodeProto]) -> set[str]:
-    """Every tensor name the tensors ``starts`` depend on (graph inputs included)."""
-    seen: set[str] = set()
-    stack = list(starts)
-    while stack:
-        name = stack.pop()
-        if name in seen:
-            continue
-        seen.add(name)
-        node = producer.get(name)
-        if node is not None:
-            stack.extend(i for i in node.input if i)
-    return seen
+    return (einsums, counts.pop()), ""
 
 
 def _branch(name: str, nodes: list[onnx.NodeProto], outputs: list[tuple[str, int]], suffix: str) -> onnx.GraphProto:
@@ -160,7 +146,7 @@ def select_ego_head(model: onnx.ModelProto, command: str = "command") -> tuple[o
     found, reason = _find_stacks(model.graph, command)
     if found is None:
         return model, HeadSelection(False, reason)
-    einsums, _, k = found
+    einsums, k = found
     graph = model.graph
     producer = {o: n for n in graph.node for o in n.output}
     order = {id(n): i for i, n in enumerate(graph.node)}
