@@ -304,6 +304,8 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
                 opset=opset, exporter=exporter)
             if plan_info is not None:
                 manifest[trt_stage.trt.MANIFEST_KEY] = plan_info
+            manifest["reports"]["kernels_observed"] = verify.observe_kernels(final_path, manifest, feeds[0])
+            log.info("kernels on this CPU: %s", verify.kernels_line(manifest["reports"]["kernels_observed"]))
             bundle_stage.write_bundle(out, final_path, manifest, sign_key=sign_key, extra_files=extra_files)
             log.info("wrote %s: %s (%s), %s%s", out, bundle_stage.MODEL_NAME, _size(out / bundle_stage.MODEL_NAME),
                      bundle_stage.MANIFEST_NAME, "".join(f", {p.name}" for p in extra_files.values()))

@@ -115,9 +115,11 @@ class QuantResult:
 
 # What each engine is meant to run -----------------------------------------------------------------
 
-# OpenVINO convolution primitives per ISA for a QDQ graph with unsigned activations (oneDNN names,
-# as the compiled model's rt_info ``primitiveType`` reports them; measured on an AMX Xeon with
-# ONEDNN_MAX_CPU_ISA capping the ISA, see benchmarks/RECIPES.md).
+# OpenVINO convolution primitives per ISA class (plop_runtime.sysinfo.cpu_isa) for a QDQ graph with
+# unsigned activations (oneDNN names, as the compiled model's rt_info ``primitiveType`` reports them;
+# measured on an AMX Xeon natively and with ONEDNN_MAX_CPU_ISA capping the ISA, benchmarks/RECIPES.md;
+# avx512_vnni also on a real AMD EPYC Zen 4, where signed asymmetric activations run the same
+# integer kernels: tests/export/test_quantize.py checks the entry of the CPU it runs on).
 _OV_INT8_CONV = {"amx": "brgconv_avx512_amx_I8", "avx512_vnni": "brgconv_avx512_I8",
                  "avx2_vnni": "brgconv_avx2_I8", "avx2": "jit_avx2_I8"}
 
@@ -359,10 +361,10 @@ def output_error(fp32_path: Path, feeds: list[dict[str, np.ndarray]]) -> Callabl
     """Mean over outputs of (mean |int8 - fp32|) / std(fp32), on ``feeds``."""
     import onnxruntime as ort
 
+    from plop_runtime.engines.onnxruntime import session_options
+
     def session(path: Path):
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 2
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), session_options(2), providers=["CPUExecutionProvider"])
 
     ref_sess = session(fp32_path)
     names = [o.name for o in ref_sess.get_outputs()]

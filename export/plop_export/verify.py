@@ -105,11 +105,10 @@ def onnx_runner(path: str | Path, threads: int = 2, name: str = "onnxruntime"):
     import onnxruntime as ort
     from polygraphy.backend.onnxrt import OnnxrtRunner
 
+    from plop_runtime.engines.onnxruntime import session_options
+
     def session():
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
 
     return OnnxrtRunner(session, name=name)
 
@@ -442,3 +441,56 @@ def evaluate_accuracy(pruned: PrunedModel, onnx_path: str | Path, samples: Sampl
 
 METRICS_NOTE = ("plop_runtime.metrics.MetricAccumulator: minADE_K, minFDE_K, MR_K at 2 m with K = num_modes, confADE; "
                 "top_mode_agreement: share of agents with the same highest-pi mode in both graphs")
+
+
+# What the engines run on the exporting machine (issue 23) ------------------------------------------
+
+KERNEL_ENGINES = ("onnxruntime", "openvino")
+_KERNEL_FIELDS = ("isa", "conv_layers", "conv_integer", "conv_primitives", "intended", "warning")
+
+
+def observe_kernels(model_path: str | Path, manifest: dict, feeds: dict[str, np.ndarray], threads: int = 2,
+                    engines: tuple[str, ...] = KERNEL_ENGINES) -> dict:
+    """The convolution kernels each installed engine runs for the graph at ``model_path`` on this CPU, as
+    the manifest's ``reports.kernels_observed`` records them: ``{isa: {"cpu": model, engine: {isa,
+    conv_layers, conv_integer, conv_primitives, intended, warning} or {"skipped": why}}}``, keyed by the
+    ISA class (:func:`plop_runtime.sysinfo.cpu_isa`) because what runs depends on it; a bundle exported on
+    another CPU kind records that kind. Each engine's runner reports its own kernels (the runtime's
+    ``Runner.kernel_report``), on an in-memory bundle of the graph and ``manifest`` (no hash yet)."""
+    from plop_runtime.bundle import Bundle, _io_specs
+    from plop_runtime.engines import create_runner
+    from plop_runtime.errors import PlopError
+    from plop_runtime.sysinfo import cpu_info, cpu_isa
+
+    config = PLOPConfig.from_dict(manifest["config"])
+    data = Path(model_path).read_bytes()
+    bundle = Bundle(path=Path(model_path).parent, manifest=manifest, config=config, model_bytes=data,
+                    sha256="(not yet bundled)", variant=manifest["variant"], precision=manifest["precision"],
+                    inputs=_io_specs(manifest, config, "inputs"), outputs=_io_specs(manifest, config, "outputs"))
+    feed = {name: feeds[name] for name in bundle.input_names}
+    observed: dict = {"cpu": cpu_info()["model"]}
+    for engine in engines:
+        try:
+            with create_runner(engine, bundle, threads=threads) as runner:
+                report = runner.kernel_report(feed)
+        except PlopError as exc:  # not installed, or the engine cannot take the graph: say so, do not fail
+            observed[engine] = {"skipped": str(exc)[:300]}
+            continue
+        observed[engine] = {k: report.get(k) for k in _KERNEL_FIELDS} if report else {"skipped": "no kernel report"}
+    return {cpu_isa(): observed}
+
+
+def kernels_line(observed: dict) -> str:
+    """One log line of :func:`observe_kernels`' record: per ISA and engine, integer / all convolutions and
+    the main primitive."""
+    parts = []
+    for isa, engines in observed.items():
+        for engine, rep in engines.items():
+            if engine == "cpu":
+                continue
+            if "skipped" in rep:
+                parts.append(f"{engine} on {isa}: skipped ({rep['skipped'][:80]})")
+                continue
+            main = next(iter(rep.get("conv_primitives") or {"-": 0}))
+            parts.append(f"{engine} on {isa}: {rep['conv_integer']}/{rep['conv_layers']} convolutions integer ({main})")
+    return "; ".join(parts)

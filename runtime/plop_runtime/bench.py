@@ -228,7 +228,6 @@ def measure_case(case: dict[str, Any]) -> dict[str, Any]:
     if case.get("cores") and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, set(case["cores"]))
     from .bundle import load_bundle
-    from .kernels import kernel_report
 
     load_before = load_average()
     frames, source = _frames(case)
@@ -326,7 +325,7 @@ def measure_case(case: dict[str, Any]) -> dict[str, Any]:
         result["e2e_above_engine"] = bool(e["fps"] > g["fps"] + slack)
 
     try:
-        result["kernels"] = kernel_report(runner, feeds[0] if feeds else _feeds_for(bundle, frames, limit=1)[0])
+        result["kernels"] = runner.kernel_report(feeds[0] if feeds else _feeds_for(bundle, frames, limit=1)[0])
     except PlopError as exc:
         result["kernels"] = {"error": str(exc)}
     predictor.close()

@@ -2,7 +2,7 @@
 
 An INT8 bundle is only fast if the engine runs integer kernels for its convolutions; engines fall
 back to float kernels silently (OpenVINO compiles signed-activation QDQ convolutions to
-``brgconv_avx512_f32`` on AMX CPUs, for instance). :func:`kernel_report` reads what ran:
+``brgconv_avx512_f32`` on AMX CPUs, for instance). Each runner's ``kernel_report`` reads what ran:
 
 - OpenVINO: the compiled model's runtime graph (``get_runtime_model()``); each op's rt_info holds
   ``layerType``, ``runtimePrecision`` and ``primitiveType`` (e.g. ``brgconv_avx512_amx_I8``).
@@ -12,7 +12,11 @@ back to float kernels silently (OpenVINO compiles signed-activation QDQ convolut
   graph optimisation: ``QLinearConv`` is integer, a ``Conv`` / ``FusedConv`` is float).
 
 The report counts the heavy layers (convolutions and matrix products) by kind (integer or float)
-and primitive, and carries a ``warning`` when an INT8 bundle runs any of them in float.
+and primitive, names the CPU's ISA class (:func:`plop_runtime.sysinfo.cpu_isa`: what ran depends on
+it, e.g. signed-activation convolutions run integer kernels on AVX-512 VNNI and float ones on AMX)
+and the kernel the bundle's recipe records for that ISA, and carries a ``warning`` when an INT8
+bundle runs more of its convolutions in float than the recipe keeps float. Each runner reports its
+own (``runner.kernel_report(feeds)``).
 """
 
 from __future__ import annotations
@@ -21,11 +25,12 @@ import json
 import os
 import tempfile
 from collections import Counter
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from .errors import EngineError
+from .sysinfo import cpu_isa
 
 OV_HEAVY = ("Convolution", "GroupConvolution", "Deconvolution", "FullyConnected", "MatMul")
 ORT_INTEGER = ("QLinearConv", "ConvInteger", "QLinearMatMul", "MatMulInteger", "MatMulIntegerToFloat", "QGemm",
@@ -34,32 +39,38 @@ ORT_FLOAT = ("Conv", "FusedConv", "NhwcFusedConv", "ConvTranspose", "Gemm", "Fus
 INTEGER_PRECISIONS = ("u8", "i8", "u4", "i4")
 
 
-def _summary(layers: list[dict[str, Any]], precision: str, engine: str, intended_float_convs: int = 0) -> dict[str, Any]:
+def _summary(layers: list[dict[str, Any]], precision: str, engine: str, intended_float_convs: int = 0,
+             intended: str | None = None) -> dict[str, Any]:
     """Counts over heavy layers; ``float_fallback`` lists the float convolutions of an INT8 bundle. The
     warning fires when more convolutions run float kernels than the recipe keeps float on purpose
-    (``intended_float_convs``, e.g. the segmentation classifier among the float output layers)."""
+    (``intended_float_convs``, e.g. the segmentation classifier among the float output layers).
+    ``intended``: the convolution primitive the bundle's recipe records for this engine on this CPU's
+    ISA (``isa``, :func:`plop_runtime.sysinfo.cpu_isa`), when it records one."""
     heavy = [l for l in layers if l["heavy"]]
     integer = [l for l in heavy if l["integer"]]
     floats = [l for l in heavy if not l["integer"]]
     convs = [l for l in heavy if "conv" in l["type"].lower()]
     conv_int = [l for l in convs if l["integer"]]
     report: dict[str, Any] = {
-        "engine": engine,
+        "engine": engine, "isa": cpu_isa(),
         "heavy_layers": len(heavy), "integer_layers": len(integer), "float_layers": len(floats),
         "conv_layers": len(convs), "conv_integer": len(conv_int),
         "primitives": dict(Counter(l["primitive"] for l in heavy).most_common()),
         "conv_primitives": dict(Counter(l["primitive"] for l in convs).most_common()),
         "float_fallback": [],
         "intended_float_convs": intended_float_convs,
+        "intended": intended,
         "warning": None,
     }
     if precision == "int8" and convs:
         fallback = [l for l in convs if not l["integer"]]
         report["float_fallback"] = [f"{l['name']} ({l['primitive']})" for l in fallback][:20]
         if len(fallback) > intended_float_convs:
+            foreseen = (f"; the recipe's record for {report['isa']} foresees it ({intended})"
+                        if intended and not primitive_is_integer(intended) else "")
             report["warning"] = (f"{engine}: {len(fallback)} of {len(convs)} convolutions of this INT8 bundle run float "
-                                 f"kernels ({Counter(l['primitive'] for l in fallback).most_common(1)[0][0]}); "
-                                 "the INT8 speed-up is lost there (see the recipe's intended kernels)")
+                                 f"kernels ({Counter(l['primitive'] for l in fallback).most_common(1)[0][0]}) on "
+                                 f"{report['isa']}; the INT8 speed-up is lost there{foreseen}")
     timed = [l for l in heavy if l.get("ms") is not None]
     if timed:
         report["heavy_ms"] = float(sum(l["ms"] for l in timed))
@@ -72,6 +83,13 @@ def main_primitive(report: Mapping[str, Any] | None) -> str:
         return "-"
     table = report.get("conv_primitives") or report.get("primitives")
     return next(iter(table)) if table else "-"
+
+
+def primitive_is_integer(primitive: str) -> bool:
+    """Whether an OpenVINO / oneDNN primitive name (``brgconv_avx512_amx_I8``, ``brgconv_avx512_f32``, a
+    recipe's record such as ``brgconv_avx512_f32 (float fall-back ...)``) names an integer kernel."""
+    head = str(primitive).split(" ", 1)[0]
+    return "_" in head and head.rsplit("_", 1)[-1].lower() in INTEGER_PRECISIONS
 
 
 def _ov_integer(precision: str, primitive: str) -> bool:
@@ -106,33 +124,32 @@ def openvino_layers(compiled) -> list[dict[str, Any]]:
     return layers
 
 
-def openvino_report(compiled, precision: str, intended_float_convs: int = 0) -> dict[str, Any]:
-    return _summary(openvino_layers(compiled), precision, "openvino", intended_float_convs)
+def openvino_report(compiled, precision: str = "int8", intended_float_convs: int = 0,
+                    intended: str | None = None) -> dict[str, Any]:
+    """:func:`_summary` of an OpenVINO CompiledModel's runtime graph (nothing is run)."""
+    return _summary(openvino_layers(compiled), precision, "openvino", intended_float_convs, intended)
 
 
 def ort_layers(model_bytes: bytes, feeds: Mapping[str, np.ndarray], threads: int = 2, runs: int = 3,
-               external_data: Mapping[str, bytes] | None = None) -> list[dict[str, Any]]:
+               external_data: Mapping[str, bytes] | None = None,
+               options: Callable[[str], Any] | None = None) -> list[dict[str, Any]]:
     """Profile ``runs`` inferences in a fresh ONNX Runtime session; one dict per optimised-graph node.
 
-    ``ms`` is the mean kernel time per inference of that node.
+    ``ms`` is the mean kernel time per inference of that node. ``options(profile_prefix)`` builds the
+    session options (a runner passes its own); by default
+    :func:`plop_runtime.engines.onnxruntime.session_options` with ``threads`` and ``external_data``.
     """
     import onnxruntime as ort
 
+    from .engines.onnxruntime import session_options
+
+    if options is None:
+        def options(prefix: str):
+            return session_options(threads, external_data=external_data, profile_prefix=prefix)
+
     with tempfile.TemporaryDirectory(prefix="plop-ort-prof-") as tmp:
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        so.log_severity_level = 3
-        so.enable_profiling = True
-        so.profile_file_prefix = os.path.join(tmp, "ort")
-        if external_data:
-            names = list(external_data)
-            so.add_external_initializers_from_files_in_memory(names, [external_data[n] for n in names],
-                                                              [len(external_data[n]) for n in names])
         try:
-            sess = ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
+            sess = ort.InferenceSession(model_bytes, options(os.path.join(tmp, "ort")), providers=["CPUExecutionProvider"])
             names = [i.name for i in sess.get_inputs()]
             feed = {n: np.ascontiguousarray(feeds[n]) for n in names}
             for _ in range(runs):
@@ -159,11 +176,13 @@ def ort_layers(model_bytes: bytes, feeds: Mapping[str, np.ndarray], threads: int
     return layers
 
 
-def ort_report(model_bytes: bytes, feeds: Mapping[str, np.ndarray], precision: str, threads: int = 2,
+def ort_report(model_bytes: bytes, feeds: Mapping[str, np.ndarray], precision: str = "int8", threads: int = 2,
                runs: int = 3, external_data: Mapping[str, bytes] | None = None,
-               intended_float_convs: int = 0) -> dict[str, Any]:
-    return _summary(ort_layers(model_bytes, feeds, threads, runs, external_data), precision, "onnxruntime",
-                    intended_float_convs)
+               intended_float_convs: int = 0, intended: str | None = None,
+               options: Callable[[str], Any] | None = None) -> dict[str, Any]:
+    """:func:`_summary` of an ONNX Runtime profile of ``model_bytes`` (:func:`ort_layers`)."""
+    return _summary(ort_layers(model_bytes, feeds, threads, runs, external_data, options), precision, "onnxruntime",
+                    intended_float_convs, intended)
 
 
 def expected_precision(bundle) -> str:
@@ -188,23 +207,22 @@ def intended_float_convs(manifest: Mapping[str, Any] | None) -> int:
     return sum(1 for name in q.get("nodes_excluded") or () if str(name).rsplit("/", 1)[-1].split("_")[0] == "Conv")
 
 
-def kernel_report(runner, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any] | None:
-    """What ``runner`` (active) ran for its bundle; None for engines that do not expose it.
+def intended_primitive(manifest: Mapping[str, Any] | None, engine: str, isa: str | None = None) -> str | None:
+    """The convolution kernel a bundle's recipe records for ``engine`` on ``isa`` (default: this CPU's),
+    from ``quantization.intended_kernels``; an ``any`` entry serves every ISA; None where none is recorded."""
+    q = (manifest or {}).get("quantization") or {}
+    table = ((q.get("intended_kernels") or {}).get(engine)) or {}
+    if not isinstance(table, Mapping):
+        return None
+    isa = cpu_isa() if isa is None else isa
+    found = table.get(isa, table.get("any"))
+    return None if found is None else str(found)
 
-    OpenVINO: read from the compiled model (``feeds`` unused). ONNX Runtime: profiled in a
-    separate session on ``feeds`` (needed). Other engines (TensorRT, the torch peers): None.
-    """
-    precision = expected_precision(runner.bundle)
-    intended = intended_float_convs(getattr(runner.bundle, "manifest", None))
-    if runner.name == "openvino":
-        if getattr(runner, "compiled", None) is None:
-            raise EngineError("kernel_report needs an active openvino runner (call activate() first)")
-        report = openvino_report(runner.compiled, precision, intended)
-        report["precision_hint"] = getattr(runner, "precision_hint", None)
-        return report
-    if runner.name == "onnxruntime":
-        if feeds is None:
-            raise EngineError("kernel_report for onnxruntime profiles a few inferences: pass feeds")
-        return ort_report(runner.bundle.model_bytes, feeds, precision, threads=runner.threads,
-                          external_data=runner.bundle.external_data or None, intended_float_convs=intended)
-    return None
+
+def bundle_expectations(bundle, engine: str) -> dict[str, Any]:
+    """The keyword arguments of :func:`openvino_report` / :func:`ort_report` that a bundle's manifest fixes:
+    the precision its convolutions should run at, the convolutions its recipe keeps float, and the kernel
+    it records for ``engine`` on this CPU's ISA."""
+    manifest = getattr(bundle, "manifest", None)
+    return {"precision": expected_precision(bundle), "intended_float_convs": intended_float_convs(manifest),
+            "intended": intended_primitive(manifest, engine) if bundle.precision == "int8" else None}

@@ -54,6 +54,24 @@ def cpu_info() -> dict:
     return info
 
 
+# The ISA classes INT8 kernels are chosen by (oneDNN's dispatch, widest first): what a kernel report,
+# a recipe's intended kernels and the tests key their expectations on. Each needs all of its flags.
+ISA_CLASSES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("amx", ("amx_tile", "amx_int8")),
+    ("avx512_vnni", ("avx512f", "avx512_vnni")),
+    ("avx512", ("avx512f",)),
+    ("avx2_vnni", ("avx2", "avx_vnni")),
+    ("avx2", ("avx2",)),
+)
+
+
+def cpu_isa(flags: list[str] | tuple[str, ...] | set[str] | None = None) -> str:
+    """The widest ISA class of :data:`ISA_CLASSES` the CPU (or ``flags``) has, under the run's oneDNN cap
+    (``cpu_info()["flags"]`` already leaves out what the cap forbids); ``"generic"`` below AVX2."""
+    have = set(cpu_info()["flags"] if flags is None else flags)
+    return next((name for name, need in ISA_CLASSES if have.issuperset(need)), "generic")
+
+
 def library_versions(names: tuple[str, ...] = ("plop-runtime", "numpy", "onnxruntime", "openvino",
                                                 "opencv-python-headless", "torch", "onnx")) -> dict:
     out = {"python": platform.python_version()}

@@ -110,6 +110,21 @@ def test_int8_bundle_replaces_atomically_and_records_quantisation(tiny_checkpoin
     assert manifest["reports"]["accuracy"]["split"] == "test"
     assert embedded["quantization"] == q
     assert [i["name"] for i in manifest["inputs"]] == ["image", "bev", "ego_past", "command"]
+    # What ran on this CPU at export time, keyed by its ISA class, each engine's report checked against
+    # the recipe's record for that ISA (issue 23: the AMX fall-back is not every CPU's behaviour).
+    from plop_runtime.kernels import primitive_is_integer
+    from plop_runtime.sysinfo import cpu_isa
+
+    observed = manifest["reports"]["kernels_observed"]
+    assert list(observed) == [cpu_isa()] and observed[cpu_isa()]["cpu"]
+    ort_seen = observed[cpu_isa()]["onnxruntime"]
+    assert ort_seen["conv_layers"] > 0 and ort_seen["conv_integer"] == ort_seen["conv_layers"]
+    assert ort_seen["intended"] == q["intended_kernels"]["onnxruntime"]["any"] and ort_seen["warning"] is None
+    ov_seen = observed[cpu_isa()]["openvino"]
+    if "skipped" not in ov_seen and ov_seen["intended"] is not None:
+        assert ov_seen["intended"] == q["intended_kernels"]["openvino"][cpu_isa()]
+        integer = primitive_is_integer(ov_seen["intended"])
+        assert (ov_seen["conv_integer"] == ov_seen["conv_layers"]) is integer and (ov_seen["warning"] is None) is integer
 
 
 def test_accuracy_gate_fails_a_damaged_int8_model(tiny_model, tiny_config, tmp_path, monkeypatch, make_samples):

@@ -11,6 +11,7 @@ from plop_export.prune import prune
 from plop_export.quantize import RECIPES, QuantConfig, float_tail_nodes, quantize
 from plop_export.verify import check_parity, parity_feeds
 from plop_runtime.errors import ConfigError, ExportError
+from plop_runtime.sysinfo import cpu_isa
 
 
 @pytest.fixture(scope="module")
@@ -112,28 +113,55 @@ def test_signed_asymmetric_is_the_recorded_float_fallback():
     assert intended_kernels(QuantConfig(recipe="dynamic"))["convolutions"].startswith("float")
 
 
-@pytest.mark.parametrize("act,symmetric,integer", [("quint8", False, True), ("qint8", True, True),
-                                                   ("qint8", False, False)])
-def test_openvino_runs_what_the_recipe_says(fp32, samples, tmp_path, act, symmetric, integer):
-    """The manifest's claim checked on the engine: unsigned (or zero-point-free) activations run integer
-    convolutions on OpenVINO, signed activations with a zero point fall back to float, and the kernel
-    report says so with a warning."""
+def _openvino_convolutions(fp32, samples, tmp_path, act: str, symmetric: bool) -> tuple[dict, dict]:
+    """(OpenVINO's kernel report of the recipe's INT8 graph on this CPU, the recipe's intended kernels)."""
     ov = pytest.importorskip("openvino")
+    from plop_export.quantize import intended_kernels
     from plop_runtime import kernels
 
-    result = quantize(fp32[1], tmp_path / "q.onnx", QuantConfig(calib_samples=3, heads="float", activation_type=act,
-                                                                 activation_symmetric=symmetric),
-                      calib=samples, progress=False)
+    config = QuantConfig(calib_samples=3, heads="float", activation_type=act, activation_symmetric=symmetric)
+    result = quantize(fp32[1], tmp_path / "q.onnx", config, calib=samples, progress=False)
     core = ov.Core()
     compiled = core.compile_model(core.read_model(str(result.path)), "CPU",
                                   {"INFERENCE_NUM_THREADS": 1, "INFERENCE_PRECISION_HINT": "f32"})
-    report = kernels.openvino_report(compiled, "int8")
-    assert report["conv_layers"] > 0
-    if integer:
-        assert report["conv_integer"] == report["conv_layers"] and report["warning"] is None
+    intended = intended_kernels(config)
+    report = kernels.openvino_report(compiled, "int8", intended=intended["openvino"].get(kernels.cpu_isa()))
+    assert report["conv_layers"] > 0 and report["isa"] == kernels.cpu_isa()
+    return report, intended
+
+
+@pytest.mark.parametrize("act,symmetric", [("quint8", False), ("qint8", False), ("qint8", True)])
+def test_openvino_runs_what_the_recipe_records_for_this_isa(fp32, samples, tmp_path, act, symmetric):
+    """The manifest's claim checked on the engine, on the CPU the test runs on: the recipe records per ISA
+    which convolution kernel OpenVINO runs (integer, or the measured float fall-back), and the engine runs
+    that kind, with the kernel report's warning exactly where it runs float."""
+    from plop_runtime import kernels
+
+    report, intended = _openvino_convolutions(fp32, samples, tmp_path, act, symmetric)
+    expected = intended["openvino"].get(report["isa"])
+    if expected is None:
+        pytest.skip(f"the recipe records no OpenVINO kernel for this CPU's ISA ({report['isa']})")
+    assert report["intended"] == expected
+    if kernels.primitive_is_integer(expected):
+        assert report["conv_integer"] == report["conv_layers"] and report["warning"] is None, report
     else:
-        assert report["conv_integer"] == 0 and "float kernels" in report["warning"]
-        assert report["float_fallback"]
+        assert report["conv_integer"] == 0 and "float kernels" in report["warning"] and report["float_fallback"]
+        assert "foresees it" in report["warning"]
+
+
+@pytest.mark.skipif(cpu_isa() != "amx", reason=f"the signed-activation float fall-back is an AMX behaviour; "
+                                               f"this CPU's ISA is {cpu_isa()}")
+def test_signed_asymmetric_activations_fall_back_to_float_on_amx(fp32, samples, tmp_path):
+    report, _ = _openvino_convolutions(fp32, samples, tmp_path, "qint8", False)
+    assert report["conv_integer"] == 0 and all(p.endswith("f32") for p in report["conv_primitives"])
+
+
+@pytest.mark.skipif(cpu_isa() != "avx512_vnni", reason=f"measured on AVX-512 VNNI CPUs without AMX (AMD EPYC Zen 4); "
+                                                       f"this CPU's ISA is {cpu_isa()}")
+def test_signed_asymmetric_activations_run_integer_kernels_on_avx512_vnni(fp32, samples, tmp_path):
+    report, _ = _openvino_convolutions(fp32, samples, tmp_path, "qint8", False)
+    assert report["conv_integer"] == report["conv_layers"], report
+    assert all("avx512" in p and p.endswith("_I8") and "amx" not in p for p in report["conv_primitives"]), report
 
 
 def test_onnxruntime_runs_integer_convolutions_for_the_default_recipe(fp32, samples, tmp_path):

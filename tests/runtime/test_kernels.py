@@ -10,7 +10,7 @@ from plop_runtime import kernels
 from plop_runtime.bundle import load_bundle
 from plop_runtime.engines import create_runner
 from plop_runtime.errors import EngineError
-from plop_runtime.kernels import _ov_integer, _summary, expected_precision, kernel_report, main_primitive
+from plop_runtime.kernels import _ov_integer, _summary, expected_precision, main_primitive
 
 
 def _layer(name, kind, prim, integer, heavy=True):
@@ -72,8 +72,8 @@ def test_onnxruntime_report_profiles_the_optimised_graph(tmp_path):
     bundle = load_bundle(bundles.make_bundle(tmp_path, "no-seg"))
     with create_runner("onnxruntime", bundle, threads=1) as runner:
         with pytest.raises(EngineError, match="pass feeds"):
-            kernel_report(runner)
-        report = kernel_report(runner, _feeds(bundle))
+            runner.kernel_report()
+        report = runner.kernel_report(_feeds(bundle))
     assert report["engine"] == "onnxruntime" and report["conv_layers"] > 0
     assert report["conv_integer"] == 0 and report["warning"] is None  # FP32 bundle
     assert set(report["conv_primitives"]) <= set(kernels.ORT_FLOAT) and report["heavy_ms"] > 0
@@ -84,16 +84,67 @@ def test_openvino_report_reads_the_runtime_graph(tmp_path):
     bundle = load_bundle(bundles.make_bundle(tmp_path, "no-seg"))
     runner = create_runner("openvino", bundle, threads=1)
     with pytest.raises(EngineError, match="active openvino runner"):
-        kernel_report(runner)
+        runner.kernel_report()
     with runner:
-        report = kernel_report(runner)
+        report = runner.kernel_report()
     assert report["engine"] == "openvino" and report["conv_layers"] > 0 and report["precision_hint"] == "f32"
     assert all(not p.lower().endswith("_i8") for p in report["conv_primitives"])
 
 
 def test_engines_without_a_report_give_none(tmp_path):
-    class Other:
-        name = "tensorrt"
-        bundle = load_bundle(bundles.make_bundle(tmp_path, "no-seg"))
+    from plop_runtime.engines.base import Runner
 
-    assert kernel_report(Other(), {"x": np.zeros(1)}) is None
+    class Other(Runner):
+        name = "other"
+
+        def activate_impl(self):
+            pass
+
+        def infer_impl(self, feeds):
+            return {}
+
+    assert Other(load_bundle(bundles.make_bundle(tmp_path, "no-seg"))).kernel_report({"x": np.zeros(1)}) is None
+
+
+@pytest.mark.parametrize("flags,isa", [
+    ({"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16"}, "amx"),
+    ({"avx2", "avx512f", "avx512_vnni", "avx512_bf16"}, "avx512_vnni"),  # AMD EPYC Zen 4
+    ({"avx2", "avx512f"}, "avx512"), ({"avx2", "avx_vnni"}, "avx2_vnni"), ({"avx2"}, "avx2"), (set(), "generic")])
+def test_isa_classes_from_cpu_flags(flags, isa):
+    from plop_runtime.sysinfo import cpu_isa
+
+    assert cpu_isa(flags) == isa
+
+
+def test_isa_follows_the_onednn_cap(monkeypatch):
+    from plop_runtime import sysinfo
+
+    monkeypatch.setattr(sysinfo, "read_cpuinfo", lambda path="/proc/cpuinfo": (
+        "Xeon", {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16"}))
+    assert sysinfo.cpu_isa() == "amx"
+    monkeypatch.setenv(sysinfo.ISA_CAP_ENV, "AVX512_CORE_VNNI")
+    assert sysinfo.cpu_isa() == "avx512_vnni"
+    monkeypatch.setenv(sysinfo.ISA_CAP_ENV, "AVX2")
+    assert sysinfo.cpu_isa() == "avx2"
+
+
+def test_the_intended_kernel_is_read_for_the_isa():
+    from plop_runtime.kernels import intended_primitive
+
+    manifest = {"quantization": {"intended_kernels": {
+        "openvino": {"amx": "brgconv_avx512_f32 (float fall-back)", "avx512_vnni": "brgconv_avx512_I8"},
+        "onnxruntime": {"any": "QLinearConv"}}}}
+    assert intended_primitive(manifest, "openvino", "amx").startswith("brgconv_avx512_f32")
+    assert intended_primitive(manifest, "openvino", "avx512_vnni") == "brgconv_avx512_I8"
+    assert intended_primitive(manifest, "openvino", "avx2") is None
+    assert intended_primitive(manifest, "onnxruntime", "avx2") == "QLinearConv"
+    assert intended_primitive({}, "openvino") is None
+    assert kernels.primitive_is_integer("brgconv_avx512_amx_I8") and kernels.primitive_is_integer("jit_avx2_I8")
+    assert not kernels.primitive_is_integer("brgconv_avx512_f32 (float fall-back measured on AMX)")
+
+
+def test_a_foreseen_fallback_says_so():
+    layers = [_layer("c1", "Convolution", "brgconv_avx512_f32", False)]
+    report = _summary(layers, "int8", "openvino", intended="brgconv_avx512_f32 (float fall-back measured on AMX)")
+    assert "foresees it" in report["warning"] and report["isa"] and report["intended"].startswith("brgconv")
+    assert "foresees" not in _summary(layers, "int8", "openvino", intended="brgconv_avx512_I8")["warning"]

@@ -203,6 +203,12 @@ class Runner(ABC):
     def deactivate_impl(self) -> None:
         """Free the session."""
 
+    def kernel_report(self, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any] | None:
+        """What the engine runs for this bundle: the kernel (primitive) and precision of each heavy layer,
+        counted (:mod:`plop_runtime.kernels`); None for an engine that does not expose it. Engines that
+        must run the graph to know (ONNX Runtime profiles) need ``feeds``."""
+        return None
+
     def describe(self) -> dict[str, Any]:
         """Engine name, threads and engine-specific settings, for logs and benchmark records."""
         return {"engine": self.name, "threads": self.threads}

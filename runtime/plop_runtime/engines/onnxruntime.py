@@ -38,6 +38,40 @@ def _import_ort():
     return onnxruntime
 
 
+def session_options(threads: int, *, optimise: bool = True, spinning: bool = True, deterministic: bool = False,
+                    affinity: list[int] | None = None, external_data: Mapping[str, bytes] | None = None,
+                    profile_prefix: str | None = None):
+    """The ``onnxruntime.SessionOptions`` of every ONNX Runtime session the project builds (the runner,
+    its kernel report's profiling session, the exporter's parity and quantisation checks), so that what
+    is verified and profiled is what the car runs: ``threads`` intra-op threads, one inter-op thread,
+    sequential execution, every graph optimisation (``optimise=False``: none), warnings off.
+    ``affinity``: CPU ids, one per thread (see the module docstring); ``external_data``: tensor files
+    by location, served from memory; ``profile_prefix``: turn ORT's profiler on, writing there."""
+    ort = _import_ort()
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimise
+                                   else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
+    so.log_severity_level = 3
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    if deterministic:
+        so.use_deterministic_compute = True
+    if affinity is not None and threads > 1:
+        # ORT numbers logical processors from 1; one entry per worker thread, ';'-separated.
+        so.add_session_config_entry("session.intra_op_thread_affinities",
+                                    ";".join(str(c + 1) for c in affinity[1:threads]))
+    if external_data:
+        names = list(external_data)
+        buffers = [external_data[n] for n in names]
+        so.add_external_initializers_from_files_in_memory(names, buffers, [len(b) for b in buffers])
+    if profile_prefix is not None:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
+    return so
+
+
 class OnnxRuntimeRunner(Runner):
     """ONNX Runtime on CPU. See the module docstring for the options."""
 
@@ -63,27 +97,10 @@ class OnnxRuntimeRunner(Runner):
         self._out_buffers: dict[tuple[str, tuple[int, ...]], np.ndarray] = {}
 
     # -- options ---------------------------------------------------------------------------------
-    def _options(self, optimise: bool):
-        ort = self.ort
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = self.threads
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.graph_optimization_level = (ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimise
-                                       else ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
-        so.log_severity_level = 3
-        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
-        if self.deterministic:
-            so.use_deterministic_compute = True
-        if self.affinity is not None and self.threads > 1:
-            # ORT numbers logical processors from 1; one entry per worker thread, ';'-separated.
-            so.add_session_config_entry("session.intra_op_thread_affinities",
-                                        ";".join(str(c + 1) for c in self.affinity[1:self.threads]))
-        if self.bundle.external_data:
-            names = list(self.bundle.external_data)
-            buffers = [self.bundle.external_data[n] for n in names]
-            so.add_external_initializers_from_files_in_memory(names, buffers, [len(b) for b in buffers])
-        return so
+    def _options(self, optimise: bool, profile_prefix: str | None = None):
+        return session_options(self.threads, optimise=optimise, spinning=self.spinning,
+                               deterministic=self.deterministic, affinity=self.affinity,
+                               external_data=self.bundle.external_data, profile_prefix=profile_prefix)
 
     # -- lifecycle -------------------------------------------------------------------------------
     def activate_impl(self) -> None:
@@ -147,6 +164,17 @@ class OnnxRuntimeRunner(Runner):
             return result
         except Exception as exc:
             raise EngineError(f"onnxruntime inference failed: {exc}") from exc
+
+    def kernel_report(self, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
+        """What ONNX Runtime runs for this bundle: a profiling session with this runner's own options, a few
+        inferences on ``feeds`` (needed), the kernel of every node (:func:`plop_runtime.kernels.ort_report`)."""
+        from ..kernels import bundle_expectations, ort_report
+
+        if feeds is None:
+            raise EngineError("the onnxruntime kernel report profiles a few inferences: pass feeds")
+        return ort_report(self.bundle.model_bytes, feeds, threads=self.threads,
+                          options=lambda prefix: self._options(optimise=True, profile_prefix=prefix),
+                          **bundle_expectations(self.bundle, self.name))
 
     def describe(self) -> dict[str, Any]:
         return {"engine": self.name, "version": self.ort.__version__, "threads": self.threads,

@@ -123,6 +123,17 @@ class OpenVinoRunner(Runner):
         except Exception as exc:
             raise EngineError(f"openvino inference failed: {exc}") from exc
 
+    def kernel_report(self, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
+        """What OpenVINO compiled for this bundle, read from the compiled model's runtime graph
+        (:func:`plop_runtime.kernels.openvino_report`; nothing is run, ``feeds`` unused)."""
+        from ..kernels import bundle_expectations, openvino_report
+
+        if self.compiled is None:
+            raise EngineError("the kernel report needs an active openvino runner (call activate() first)")
+        report = openvino_report(self.compiled, **bundle_expectations(self.bundle, self.name))
+        report["precision_hint"] = self.precision_hint
+        return report
+
     def describe(self) -> dict[str, Any]:
         return {"engine": self.name, "version": self.ov.__version__, "threads": self.threads,
                 "precision_hint": self.precision_hint, "device": self.device,
