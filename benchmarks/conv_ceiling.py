@@ -42,10 +42,10 @@ from onnx import numpy_helper, shape_inference
 sys.path.insert(0, str(Path(__file__).parent))
 from profile_engine import drive_feeds  # noqa: E402
 
-from plop_runtime.bench import PEAK_MACS_PER_CYCLE, kernel_kind, peak_macs  # noqa: E402
+from plop_runtime.tools.bench import PEAK_MACS_PER_CYCLE, kernel_kind, peak_macs  # noqa: E402
 from plop_runtime.bundle import load_bundle  # noqa: E402
-from plop_runtime.replay import load_frames  # noqa: E402
-from plop_runtime.sysinfo import cpu_clock_ghz, cpu_info, load_average  # noqa: E402
+from plop_runtime.tools.replay import load_frames  # noqa: E402
+from plop_runtime.tools.sysinfo import cpu_clock_ghz, cpu_info, load_average  # noqa: E402
 
 PASS_THROUGH = ("Relu", "Clip", "LeakyRelu")  # ops between a convolution and its requantisation
 

@@ -115,10 +115,10 @@ def _spread(runs: list[dict], key: str) -> str:
 
 
 def refresh_warning(result: dict) -> dict:
-    """The kernel warning of a plop-bench result under the current rule (plop_runtime.kernels): float
+    """The kernel warning of a plop-bench result under the current rule (plop_runtime.tools.engine_kernels): float
     convolutions beyond those the bundle's recipe keeps float on purpose. Reports written before that
     rule warned on every float convolution; the kernels that ran are the same either way."""
-    from plop_runtime.kernels import intended_float_convs
+    from plop_runtime.tools.engine_kernels import intended_float_convs
 
     kernels = result.get("kernels")
     if not isinstance(kernels, dict) or "intended_float_convs" in kernels:

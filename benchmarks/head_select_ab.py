@@ -28,8 +28,8 @@ from profile_engine import drive_feeds  # noqa: E402
 
 from plop_export.head_select import select_ego_head  # noqa: E402
 from plop_runtime.bundle import load_bundle  # noqa: E402
-from plop_runtime.replay import load_frames  # noqa: E402
-from plop_runtime.sysinfo import cpu_info, load_average  # noqa: E402
+from plop_runtime.tools.replay import load_frames  # noqa: E402
+from plop_runtime.tools.sysinfo import cpu_info, load_average  # noqa: E402
 
 
 def _runner(engine: str, model_bytes: bytes, threads: int):

@@ -21,7 +21,7 @@ import numpy as np
 
 from plop_runtime.bundle import load_bundle
 from plop_runtime.predictor import Predictor
-from plop_runtime.replay import load_frames
+from plop_runtime.tools.replay import load_frames
 from plop_runtime.stream import InputBuilder
 
 

@@ -66,7 +66,7 @@ def in_loop(args: argparse.Namespace) -> None:
 
     from plop_runtime import outputs, predictor, stream
     from plop_runtime.health import HealthReport
-    from plop_runtime.replay import load_frames, procedural_drive
+    from plop_runtime.tools.replay import load_frames, procedural_drive
 
     timings: dict[str, list[float]] = collections.defaultdict(list)
 
@@ -139,7 +139,7 @@ def main() -> None:
     from plop_runtime.config import PLOPConfig
     from plop_runtime.image import normalise_image, resize_image
     from plop_runtime.outputs import OutputDecoder, check_outputs
-    from plop_runtime.replay import load_frames, procedural_drive
+    from plop_runtime.tools.replay import load_frames, procedural_drive
     from plop_runtime.stream import InputBuilder
 
     cfg = PLOPConfig.preset(args.config)

@@ -11,7 +11,7 @@ is timed on ONNX Runtime (this CPU's native ISA) and on OpenVINO with oneDNN cap
 this CPU has (``ONEDNN_MAX_CPU_ISA``: AMX, AVX-512 VNNI, AVX2 VNNI, AVX2), each engine/ISA in its
 own process. Time: median and spread of ``--repeats`` repeats of ``--runs`` inferences each, after
 a warm-up, all graphs of one engine/ISA interleaved in one process (same-run ratios), on the same feeds (a procedural drive through the runtime's InputBuilder). Kernels:
-:mod:`plop_runtime.kernels` (OpenVINO runtime graph; ONNX Runtime profiler).
+:mod:`plop_runtime.tools.engine_kernels` (OpenVINO runtime graph; ONNX Runtime profiler).
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ class _Samples:
 
 
 def _feeds(config, inputs: tuple[str, ...], count: int, data: str | None) -> list[dict[str, np.ndarray]]:
-    from plop_runtime.replay import load_frames, procedural_drive
+    from plop_runtime.tools.replay import load_frames, procedural_drive
     from plop_runtime.stream import InputBuilder
 
     frames = load_frames(data, count=count + 20) if data else procedural_drive(count + 20)
@@ -110,7 +110,7 @@ def build_graphs(args, work: Path) -> tuple[dict[str, Path], Path, dict]:
 
 def _runner(engine: str, graph: str, feeds: dict, threads: int, precision: str):
     """(run-once callable, kernel report) for one graph on one engine."""
-    from plop_runtime import kernels
+    from plop_runtime.tools import engine_kernels as kernels
 
     if engine == "onnxruntime":
         import onnxruntime as ort
@@ -167,8 +167,8 @@ def _child(engine: str, plan: list[list[str]], feeds_path: str, runs: int, repea
 
 
 def measure(graphs: dict[str, Path], feeds: Path, args) -> list[dict]:
-    from plop_runtime import kernels
-    from plop_runtime.sysinfo import cpu_info
+    from plop_runtime.tools import engine_kernels as kernels
+    from plop_runtime.tools.sysinfo import cpu_info
 
     flags = set(cpu_info()["flags"])
     plans = [("onnxruntime", "native", None)]
@@ -243,7 +243,7 @@ def main() -> None:
     p.add_argument("--out", default=str(HERE / "recipes.json"))
     p.add_argument("--markdown", default=None)
     args = p.parse_args()
-    from plop_runtime.sysinfo import cpu_info
+    from plop_runtime.tools.sysinfo import cpu_info
 
     load_before = os.getloadavg()
     work = Path(args.work or tempfile.mkdtemp(prefix="plop-recipes-"))

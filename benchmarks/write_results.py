@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from plop_runtime.bench import format_markdown
+from plop_runtime.tools.bench import format_markdown
 
 TARGETS = [  # (label, variant, minimum end-to-end FPS) from issues 6 and 12 (an AMX machine)
     ("no-seg (ego + neighbours), best INT8 engine, end to end", "no-seg", 60.0),

@@ -23,7 +23,7 @@ import numpy as np
 
 from plop_runtime import Frame, Predictor
 from plop_runtime.logs import DriveLog, list_logs
-from plop_runtime.replay import procedural_drive
+from plop_runtime.tools.replay import procedural_drive
 
 PERIOD_S = 0.1
 

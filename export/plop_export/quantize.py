@@ -115,7 +115,7 @@ class QuantResult:
 
 # What each engine is meant to run -----------------------------------------------------------------
 
-# OpenVINO convolution primitives per ISA class (plop_runtime.sysinfo.cpu_isa) for a QDQ graph with
+# OpenVINO convolution primitives per ISA class (plop_runtime.tools.sysinfo.cpu_isa) for a QDQ graph with
 # unsigned activations (oneDNN names, as the compiled model's rt_info ``primitiveType`` reports them;
 # measured on an AMX Xeon natively and with ONEDNN_MAX_CPU_ISA capping the ISA, benchmarks/RECIPES.md;
 # avx512_vnni also on a real AMD EPYC Zen 4, where signed asymmetric activations run the same
@@ -127,7 +127,7 @@ _OV_INT8_CONV = {"amx": "brgconv_avx512_amx_I8", "avx512_vnni": "brgconv_avx512_
 def intended_kernels(config: QuantConfig) -> dict:
     """Convolution kernels each engine should run for this recipe, by ISA (the manifest's record).
 
-    ``plop-bench`` compares these with what ran (:mod:`plop_runtime.kernels`); a float primitive on
+    ``plop-bench`` compares these with what ran (:mod:`plop_runtime.tools.engine_kernels`); a float primitive on
     an INT8 bundle is a fall-back and is flagged. Signed activations with a zero point (QInt8,
     asymmetric) are the measured fall-back case: OpenVINO on AMX compiles them to float convolutions.
     """

@@ -454,13 +454,13 @@ def observe_kernels(model_path: str | Path, manifest: dict, feeds: dict[str, np.
     """The convolution kernels each installed engine runs for the graph at ``model_path`` on this CPU, as
     the manifest's ``reports.kernels_observed`` records them: ``{isa: {"cpu": model, engine: {isa,
     conv_layers, conv_integer, conv_primitives, intended, warning} or {"skipped": why}}}``, keyed by the
-    ISA class (:func:`plop_runtime.sysinfo.cpu_isa`) because what runs depends on it; a bundle exported on
+    ISA class (:func:`plop_runtime.tools.sysinfo.cpu_isa`) because what runs depends on it; a bundle exported on
     another CPU kind records that kind. Each engine's runner reports its own kernels (the runtime's
     ``Runner.kernel_report``), on an in-memory bundle of the graph and ``manifest`` (no hash yet)."""
     from plop_runtime.bundle import Bundle, _io_specs
     from plop_runtime.engines import create_runner
     from plop_runtime.errors import PlopError
-    from plop_runtime.sysinfo import cpu_info, cpu_isa
+    from plop_runtime.tools.sysinfo import cpu_info, cpu_isa
 
     config = PLOPConfig.from_dict(manifest["config"])
     data = Path(model_path).read_bytes()

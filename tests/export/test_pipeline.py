@@ -112,8 +112,8 @@ def test_int8_bundle_replaces_atomically_and_records_quantisation(tiny_checkpoin
     assert [i["name"] for i in manifest["inputs"]] == ["image", "bev", "ego_past", "command"]
     # What ran on this CPU at export time, keyed by its ISA class, each engine's report checked against
     # the recipe's record for that ISA (issue 23: the AMX fall-back is not every CPU's behaviour).
-    from plop_runtime.kernels import primitive_is_integer
-    from plop_runtime.sysinfo import cpu_isa
+    from plop_runtime.tools.engine_kernels import primitive_is_integer
+    from plop_runtime.tools.sysinfo import cpu_isa
 
     observed = manifest["reports"]["kernels_observed"]
     assert list(observed) == [cpu_isa()] and observed[cpu_isa()]["cpu"]

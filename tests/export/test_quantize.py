@@ -11,7 +11,7 @@ from plop_export.prune import prune
 from plop_export.quantize import RECIPES, QuantConfig, float_tail_nodes, quantize
 from plop_export.verify import check_parity, parity_feeds
 from plop_runtime.errors import ConfigError, ExportError
-from plop_runtime.sysinfo import cpu_isa
+from plop_runtime.tools.sysinfo import cpu_isa
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +117,7 @@ def _openvino_convolutions(fp32, samples, tmp_path, act: str, symmetric: bool) -
     """(OpenVINO's kernel report of the recipe's INT8 graph on this CPU, the recipe's intended kernels)."""
     ov = pytest.importorskip("openvino")
     from plop_export.quantize import intended_kernels
-    from plop_runtime import kernels
+    from plop_runtime.tools import engine_kernels as kernels
 
     config = QuantConfig(calib_samples=3, heads="float", activation_type=act, activation_symmetric=symmetric)
     result = quantize(fp32[1], tmp_path / "q.onnx", config, calib=samples, progress=False)
@@ -135,7 +135,7 @@ def test_openvino_runs_what_the_recipe_records_for_this_isa(fp32, samples, tmp_p
     """The manifest's claim checked on the engine, on the CPU the test runs on: the recipe records per ISA
     which convolution kernel OpenVINO runs (integer, or the measured float fall-back), and the engine runs
     that kind, with the kernel report's warning exactly where it runs float."""
-    from plop_runtime import kernels
+    from plop_runtime.tools import engine_kernels as kernels
 
     report, intended = _openvino_convolutions(fp32, samples, tmp_path, act, symmetric)
     expected = intended["openvino"].get(report["isa"])
@@ -165,7 +165,7 @@ def test_signed_asymmetric_activations_run_integer_kernels_on_avx512_vnni(fp32, 
 
 
 def test_onnxruntime_runs_integer_convolutions_for_the_default_recipe(fp32, samples, tmp_path):
-    from plop_runtime import kernels
+    from plop_runtime.tools import engine_kernels as kernels
 
     pruned, path = fp32
     result = quantize(path, tmp_path / "q.onnx", QuantConfig(calib_samples=3, heads="float"), calib=samples,

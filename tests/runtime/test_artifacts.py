@@ -327,7 +327,7 @@ def test_sessions_use_the_verified_bytes_external_data_included(ext_bundle, sour
 
 
 def bundles_frames():
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
 
     return procedural_drive(3, points=500, vehicles=3, image_size=(36, 64))
 

@@ -7,7 +7,7 @@ import time
 import pytest
 
 import test_bundle as bundles
-from plop_runtime import bench
+from plop_runtime.tools import bench
 from plop_runtime.errors import ConfigError
 
 
@@ -103,7 +103,7 @@ def test_non_default_int8_recipes_are_named_in_the_table():
 
 
 def test_an_isa_cap_narrows_the_flags_and_is_said_in_every_table(case_result, monkeypatch):
-    from plop_runtime import sysinfo
+    from plop_runtime.tools import sysinfo
 
     native = sysinfo.cpu_info()
     assert "isa_cap" not in native and bench.isa_cap_note(native) is None
@@ -123,7 +123,7 @@ def test_max_isa_refuses_once_an_engine_is_loaded(monkeypatch, capsys):
     import sys
     import types
 
-    from plop_runtime import bench_cli
+    from plop_runtime.tools import bench_cli
 
     monkeypatch.setitem(sys.modules, "openvino", types.ModuleType("openvino"))
     assert bench_cli.main(["b", "--max-isa", "avx512_core_vnni"]) == 2

@@ -307,7 +307,7 @@ def test_stored_sample_bev_is_reproduced_bit_for_bit(tick_kernels):
     """A fixed drive through the runtime's InputBuilder gives the stored digest of the BEV and image."""
     import hashlib
 
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
     from plop_runtime.stream import InputBuilder
 
     builder = InputBuilder(CFG)

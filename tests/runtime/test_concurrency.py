@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from plop_runtime import Predictor
-from plop_runtime.replay import procedural_drive
+from plop_runtime.tools.replay import procedural_drive
 
 
 import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)

@@ -122,7 +122,7 @@ def _cmd(stages) -> list[str]:
 
 def _tiny_dataset(root: Path) -> Path:
     from plop_runtime.logs import DriveLogWriter
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
 
     writer = DriveLogWriter(root / "logs" / "drive", scene="drive", source="test", camera={"fov_deg": 70})
     for frame in procedural_drive(4, points=1000, vehicles=3, image_size=(90, 160)):

@@ -57,7 +57,7 @@ def test_a_dense_scene_and_the_ego_only_bundle_are_ok(tmp_path):
     ego-only bundle (no neighbour inputs at all) must come back ok once warmed up."""
     import bundle_factory as bf
     from plop_runtime import Predictor
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
 
     frames = procedural_drive(24, points=400, vehicles=16, image_size=(36, 64))
     for variant in ("full", "ego-only"):

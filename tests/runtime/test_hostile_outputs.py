@@ -14,7 +14,7 @@ import pytest
 import bundle_factory as bf
 from plop_runtime import Predictor
 from plop_runtime.errors import OutputContractError
-from plop_runtime.replay import procedural_drive
+from plop_runtime.tools.replay import procedural_drive
 
 HAS_OPENVINO = __import__("importlib").util.find_spec("openvino") is not None
 ENGINES = ["onnxruntime"] + (["openvino"] if HAS_OPENVINO else [])

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 import test_bundle as bundles
-from plop_runtime import kernels
+from plop_runtime.tools import engine_kernels as kernels
 from plop_runtime.bundle import load_bundle
 from plop_runtime.engines import create_runner
 from plop_runtime.errors import EngineError
-from plop_runtime.kernels import _ov_integer, _summary, expected_precision, main_primitive
+from plop_runtime.tools.engine_kernels import _ov_integer, _summary, expected_precision, main_primitive
 
 
 def _layer(name, kind, prim, integer, heavy=True):
@@ -40,7 +40,7 @@ def test_float_convolutions_of_an_int8_bundle_are_a_warned_fallback():
 
 
 def test_intended_float_convolutions_come_from_the_recipe_exclusions():
-    from plop_runtime.kernels import intended_float_convs
+    from plop_runtime.tools.engine_kernels import intended_float_convs
 
     manifest = {"quantization": {"nodes_excluded": [
         "/classify/Conv", "/lstm/LSTM", "/out/Gemm", "/Concat_10", "/head/Conv_3"]}}
@@ -111,13 +111,13 @@ def test_engines_without_a_report_give_none(tmp_path):
     ({"avx2", "avx512f", "avx512_vnni", "avx512_bf16"}, "avx512_vnni"),  # AMD EPYC Zen 4
     ({"avx2", "avx512f"}, "avx512"), ({"avx2", "avx_vnni"}, "avx2_vnni"), ({"avx2"}, "avx2"), (set(), "generic")])
 def test_isa_classes_from_cpu_flags(flags, isa):
-    from plop_runtime.sysinfo import cpu_isa
+    from plop_runtime.tools.sysinfo import cpu_isa
 
     assert cpu_isa(flags) == isa
 
 
 def test_isa_follows_the_onednn_cap(monkeypatch):
-    from plop_runtime import sysinfo
+    from plop_runtime.tools import sysinfo
 
     monkeypatch.setattr(sysinfo, "read_cpuinfo", lambda path="/proc/cpuinfo": (
         "Xeon", {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16"}))
@@ -129,7 +129,7 @@ def test_isa_follows_the_onednn_cap(monkeypatch):
 
 
 def test_the_intended_kernel_is_read_for_the_isa():
-    from plop_runtime.kernels import intended_primitive
+    from plop_runtime.tools.engine_kernels import intended_primitive
 
     manifest = {"quantization": {"intended_kernels": {
         "openvino": {"amx": "brgconv_avx512_f32 (float fall-back)", "avx512_vnni": "brgconv_avx512_I8"},

@@ -102,7 +102,7 @@ except ImportError:
     blocked = True
 import numpy as np
 from plop_runtime import Predictor
-from plop_runtime.replay import procedural_drive
+from plop_runtime.tools.replay import procedural_drive
 
 with Predictor.from_bundle(sys.argv[2], threads=1) as predictor:
     for frame in procedural_drive(22, points=2000, vehicles=4, image_size=(90, 160)):

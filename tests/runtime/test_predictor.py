@@ -244,7 +244,7 @@ def test_plop_predict_file_layout(bundle_and_model, tmp_path):
     import json
 
     from plop_runtime.logs import DriveLog
-    from plop_runtime.predict_cli import main
+    from plop_runtime.tools.predict_cli import main
 
     frames_b = make_frames(n=30, vehicles=2, seed=20)
     data = _write_dataset(tmp_path / "data", {"scene-a": make_frames(n=8, seed=21), "scene-b": frames_b},
@@ -312,7 +312,7 @@ def test_plop_predict_uses_the_sample_frames(bundle_and_model, tmp_path):
     import json
 
     from plop_deploy.data.build import build_samples
-    from plop_runtime.predict_cli import predict_dataset
+    from plop_runtime.tools.predict_cli import predict_dataset
 
     data = _write_dataset(tmp_path / "data", {"s1": make_frames(n=70, vehicles=1, seed=40)}, None)
     build_samples(data, "tiny", stride=3, splits=(0.0, 0.0, 1.0), seed=0, progress=False)

@@ -18,7 +18,7 @@ import bundle_factory as bf
 from plop_runtime import Predictor
 from plop_runtime.bundle import load_bundle
 from plop_runtime.errors import SignatureError
-from plop_runtime.keys_cli import main as keys_main
+from plop_runtime.tools.keys_cli import main as keys_main
 from plop_runtime.signing import (SIGNATURE_NAME, generate_keypair, key_id, load_public_key, sign_bundle,
                                   verify_manifest)
 
@@ -188,7 +188,7 @@ def test_plop_keys_cli(tmp_path, keys, capsys):
 
 
 def test_signed_prediction_matches_unsigned(signed, keys, tmp_path):
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
 
     frames = procedural_drive(3, points=300, vehicles=2, image_size=(36, 64))
     with Predictor.from_bundle(signed, trusted_keys=[keys["vendor"][1]], threads=1) as a, \

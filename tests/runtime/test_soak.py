@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from plop_runtime.errors import ConfigError
-from plop_runtime.soak import SoakSettings, cycled, main, process_stats, run_soak
+from plop_runtime.tools.soak import SoakSettings, cycled, main, process_stats, run_soak
 
 
 import test_bundle as bundles  # noqa: E402 (tests/runtime/conftest.py puts this folder on sys.path)
@@ -35,7 +35,7 @@ def test_process_stats_are_read():
 
 
 def test_cycled_timestamps_always_increase():
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
 
     frames = procedural_drive(5, points=100, vehicles=2, image_size=(8, 8))
     out = list(cycled(frames, 17))
@@ -79,7 +79,7 @@ def test_a_leak_is_reported_as_not_flat(folder, monkeypatch):
 
 def test_cli_with_drive_logs_and_json(folder, tmp_path, capsys):
     from plop_runtime.logs import DriveLogWriter
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
 
     writer = DriveLogWriter(tmp_path / "data" / "logs" / "drive", scene="drive", source="test", camera={"fov_deg": 70})
     for frame in procedural_drive(24, points=2000, vehicles=4, image_size=(90, 160)):

@@ -31,7 +31,7 @@ SCRIPT = textwrap.dedent("""
     import numpy as np
     import plop_runtime
     from plop_runtime import Predictor, native
-    from plop_runtime.replay import procedural_drive
+    from plop_runtime.tools.replay import procedural_drive
 
     frames = procedural_drive(22, points=3000, vehicles=4, image_size=(90, 160))
     with Predictor.from_bundle(sys.argv[1]) as p:

@@ -205,7 +205,7 @@ class Runner(ABC):
 
     def kernel_report(self, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any] | None:
         """What the engine runs for this bundle: the kernel (primitive) and precision of each heavy layer,
-        counted (:mod:`plop_runtime.kernels`); None for an engine that does not expose it. Engines that
+        counted (:mod:`plop_runtime.tools.engine_kernels`); None for an engine that does not expose it. Engines that
         must run the graph to know (ONNX Runtime profiles) need ``feeds``."""
         return None
 

@@ -167,8 +167,8 @@ class OnnxRuntimeRunner(Runner):
 
     def kernel_report(self, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
         """What ONNX Runtime runs for this bundle: a profiling session with this runner's own options, a few
-        inferences on ``feeds`` (needed), the kernel of every node (:func:`plop_runtime.kernels.ort_report`)."""
-        from ..kernels import bundle_expectations, ort_report
+        inferences on ``feeds`` (needed), the kernel of every node (:func:`plop_runtime.tools.engine_kernels.ort_report`)."""
+        from ..tools.engine_kernels import bundle_expectations, ort_report
 
         if feeds is None:
             raise EngineError("the onnxruntime kernel report profiles a few inferences: pass feeds")

@@ -125,8 +125,8 @@ class OpenVinoRunner(Runner):
 
     def kernel_report(self, feeds: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
         """What OpenVINO compiled for this bundle, read from the compiled model's runtime graph
-        (:func:`plop_runtime.kernels.openvino_report`; nothing is run, ``feeds`` unused)."""
-        from ..kernels import bundle_expectations, openvino_report
+        (:func:`plop_runtime.tools.engine_kernels.openvino_report`; nothing is run, ``feeds`` unused)."""
+        from ..tools.engine_kernels import bundle_expectations, openvino_report
 
         if self.compiled is None:
             raise EngineError("the kernel report needs an active openvino runner (call activate() first)")

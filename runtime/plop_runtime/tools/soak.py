@@ -3,7 +3,7 @@
 The vehicle calls ``Predictor.step(frame)`` at 10 Hz for hours; a leak of a few kilobytes per
 tick, a file descriptor or a thread left behind per call, or a latency that creeps up would only
 show after thousands of ticks. :func:`run_soak` replays a short drive (a dataset's drive log with
-``data``, else :func:`plop_runtime.replay.procedural_drive` at camera and lidar sizes), cycling it
+``data``, else :func:`plop_runtime.tools.replay.procedural_drive` at camera and lidar sizes), cycling it
 with timestamps that keep increasing, through one Predictor as fast as it goes, and every
 ``report_every`` steps records the process's resident memory (RSS), open file descriptors, OS
 threads and the latency percentiles of that interval.
@@ -36,9 +36,9 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
+from ..errors import ConfigError, PlopError
+from ..frames import Frame
 from .bench import latency_stats
-from .errors import ConfigError, PlopError
-from .frames import Frame
 
 
 @dataclass(frozen=True)
@@ -148,7 +148,7 @@ def run_soak(settings: SoakSettings, progress: bool = True,
     whose health report flagged an input degradation) and degraded_flags (flag -> ticks), and
     ``flat``.
     """
-    from .predictor import Predictor
+    from ..predictor import Predictor
 
     frames = _load(settings)
     bar = None

@@ -1,4 +1,4 @@
-"""``plop-bench``: a thin CLI over :func:`plop_runtime.bench.run_bench`."""
+"""``plop-bench``: a thin CLI over :func:`plop_runtime.tools.bench.run_bench`."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import argparse
 import os
 import sys
 
+from ..errors import PlopError
 from .bench import TORCH_ENGINES
-from .errors import PlopError
 from .sysinfo import ISA_CAP_ENV, ISA_CAPS, OV_ISA_CAP_ENV
 
 

@@ -12,7 +12,7 @@ back to float kernels silently (OpenVINO compiles signed-activation QDQ convolut
   graph optimisation: ``QLinearConv`` is integer, a ``Conv`` / ``FusedConv`` is float).
 
 The report counts the heavy layers (convolutions and matrix products) by kind (integer or float)
-and primitive, names the CPU's ISA class (:func:`plop_runtime.sysinfo.cpu_isa`: what ran depends on
+and primitive, names the CPU's ISA class (:func:`plop_runtime.tools.sysinfo.cpu_isa`: what ran depends on
 it, e.g. signed-activation convolutions run integer kernels on AVX-512 VNNI and float ones on AMX)
 and the kernel the bundle's recipe records for that ISA, and carries a ``warning`` when an INT8
 bundle runs more of its convolutions in float than the recipe keeps float. Each runner reports its
@@ -29,7 +29,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from .errors import EngineError
+from ..errors import EngineError
 from .sysinfo import cpu_isa
 
 OV_HEAVY = ("Convolution", "GroupConvolution", "Deconvolution", "FullyConnected", "MatMul")
@@ -45,7 +45,7 @@ def _summary(layers: list[dict[str, Any]], precision: str, engine: str, intended
     warning fires when more convolutions run float kernels than the recipe keeps float on purpose
     (``intended_float_convs``, e.g. the segmentation classifier among the float output layers).
     ``intended``: the convolution primitive the bundle's recipe records for this engine on this CPU's
-    ISA (``isa``, :func:`plop_runtime.sysinfo.cpu_isa`), when it records one."""
+    ISA (``isa``, :func:`plop_runtime.tools.sysinfo.cpu_isa`), when it records one."""
     heavy = [l for l in layers if l["heavy"]]
     integer = [l for l in heavy if l["integer"]]
     floats = [l for l in heavy if not l["integer"]]
@@ -141,7 +141,7 @@ def ort_layers(model_bytes: bytes, feeds: Mapping[str, np.ndarray], threads: int
     """
     import onnxruntime as ort
 
-    from .engines.onnxruntime import session_options
+    from ..engines.onnxruntime import session_options
 
     if options is None:
         def options(prefix: str):

@@ -34,11 +34,11 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .config import PLOPConfig
-from .errors import DataError, PlopError
-from .logs import DriveLog, list_logs
-from .predictor import Predictor
-from .samples import SampleReader, config_sample_key
+from ..config import PLOPConfig
+from ..errors import DataError, PlopError
+from ..logs import DriveLog, list_logs
+from ..predictor import Predictor
+from ..samples import SampleReader, config_sample_key
 
 PREDICTIONS_FORMAT = "plop-predictions"
 PREDICTIONS_VERSION = 1

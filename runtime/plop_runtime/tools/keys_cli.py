@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .errors import PlopError
+from ..errors import PlopError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from . import signing
+    from .. import signing
 
     try:
         if args.command == "generate":
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "sign":
             print(signing.sign_bundle(args.bundle, args.key))
         else:
-            from .bundle import load_bundle
+            from ..bundle import load_bundle
 
             bundle = load_bundle(args.bundle, trusted_keys=args.trusted)
             print(f"{bundle.path}: verified, signed by key {bundle.signed_by}")

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
-from .frames import Detections, Frame
-from .logs import DriveLog, list_logs
+from ..errors import DataError
+from ..frames import Detections, Frame
+from ..logs import DriveLog, list_logs
 
 
 def load_frames(dataset: str | Path, count: int = 200, split: str | None = "test") -> list[Frame]:

@@ -22,7 +22,7 @@ available) and re-primed untimed with the first ``bev_frames - 1`` frames, so ev
 has a full 20-frame BEV history, as in steady driving (a tick with a short history rasterises
 fewer frames and would flatter the figure).
 
-What ran (``kernels``): the per-layer kernels of the engine (:mod:`plop_runtime.kernels`), a
+What ran (``kernels``): the per-layer kernels of the engine (:mod:`plop_runtime.tools.engine_kernels`), a
 warning when an INT8 bundle runs float convolutions. Roofline: the graph's multiply-adds (counted
 at export, manifest ``reports.prune.flops_after / 2``) over the engine-only p50, as a fraction of
 this CPU's peak MAC rate for the precision that ran (:func:`peak_macs`).
@@ -47,8 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from . import native
-from .errors import ConfigError, PlopError
+from .. import native
+from ..errors import ConfigError, PlopError
 from .sysinfo import cpu_clock_ghz, cpu_info, library_versions, load_average, memory_total_gib
 
 TORCH_ENGINES = ("torch-eager", "torch-compile-bf16", "torch-pt2e-int8")
@@ -192,9 +192,9 @@ def _frames(settings: dict[str, Any]):
 
 
 def _make_predictor(bundle_path: str, engine: str, threads: int, checkpoint: str | None, calib_feeds=None):
-    from .bundle import load_bundle
-    from .engines import create_runner
-    from .predictor import Predictor
+    from ..bundle import load_bundle
+    from ..engines import create_runner
+    from ..predictor import Predictor
 
     bundle = load_bundle(bundle_path)
     if engine in TORCH_ENGINES:
@@ -211,7 +211,7 @@ def _make_predictor(bundle_path: str, engine: str, threads: int, checkpoint: str
 
 def _feeds_for(bundle, frames, every: int = 5, limit: int = 40) -> list[dict[str, np.ndarray]]:
     """Engine feeds for every ``every``-th frame of the drive (full history each), at most ``limit``."""
-    from .stream import InputBuilder
+    from ..stream import InputBuilder
 
     builder = InputBuilder(bundle.config, with_neighbours=bundle.has_neighbours)
     feeds = []
@@ -227,7 +227,7 @@ def measure_case(case: dict[str, Any]) -> dict[str, Any]:
     """Measure one bundle on one engine in this process (called in a fresh spawned process)."""
     if case.get("cores") and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, set(case["cores"]))
-    from .bundle import load_bundle
+    from ..bundle import load_bundle
 
     load_before = load_average()
     frames, source = _frames(case)
@@ -441,7 +441,7 @@ def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     head = ["bundle", "engine", "thr", "e2e FPS", "e2e spread", "p50 ms", "p99 ms", "engine FPS", "eng spread",
             "pre ms", "post ms", "x eager", "x compile", "x pt2e", "kernel", "roofline", "compile s", "1st ms",
             "RSS MB", "load", "notes"]
-    from .kernels import main_primitive
+    from .engine_kernels import main_primitive
 
     rows = []
     for r in report["results"]:
