@@ -321,6 +321,7 @@ class PLOP(nn.Module):
         if cfg.degree >= 2:
             e_quad[-2] = 1.0
         self.register_buffer("e_quad", e_quad, persistent=False)
+        init_convolutions(self)
         # Training may run the convolutional encoders and the segmentation decoder under CPU autocast
         # (torch.bfloat16: AMX / AVX-512 BF16 kernels, plop_deploy.train --precision); the track
         # encoders, the heads and the motion prior stay float32, and so does every output. None (the
@@ -422,6 +423,25 @@ class PLOP(nn.Module):
             if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
                 module.weight.data = module.weight.data.contiguous(memory_format=memory_format)
         return self
+
+
+@torch.no_grad()
+def init_convolutions(module: nn.Module) -> nn.Module:
+    """Kaiming-normal (fan-out, ReLU) weights and zero biases for every 2-D and 3-D convolution, in place.
+
+    PyTorch's default (Kaiming-uniform with a = sqrt(5), i.e. a weight variance of 1 / (3 fan-in)) shrinks
+    the signal by about 1/3 per ReLU layer in the BN-free VGG and 3-D BEV encoders: at the small preset
+    the untrained image code varied across inputs by 1e-5 of its magnitude (the paper VGG16 by 4e-5), the
+    BEV code by 3e-3, and training never recovered the camera path (issue 24). With this init (the one
+    torchvision gives VGG for the same reason) the same untrained codes vary by 36 % and 74 %. Batch-norm
+    layers keep their unit / zero init; fully connected layers keep PyTorch's default.
+    """
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.Conv3d)):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+    return module
 
 
 def example_inputs(cfg: PLOPConfig, batch: int = 1, neighbours: int | None = None,

@@ -34,8 +34,9 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import ConfigMismatchError, DataError, PlopError
-from plop_runtime.sysinfo import read_cpuinfo
+from plop_runtime.tools.sysinfo import read_cpuinfo
 
+from .activity import ActivityMeter, branch_codes, code_spreads, encoder_grad_norms
 from .checkpoint import load_checkpoint, save_checkpoint
 from .data.augment import AUGMENTATIONS, Mirrored
 from .data.dataset import collate, model_inputs
@@ -231,13 +232,23 @@ def scale_departures(model: PLOP, gain: float) -> None:
 
 
 def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
-               config: PLOPConfig, loss_config: LossConfig | None = None) -> dict[str, float]:
-    """One optimizer step on ``batch`` (tensors already on the model's device); returns the losses."""
-    outputs = net(**model_inputs(batch))
+               config: PLOPConfig, loss_config: LossConfig | None = None,
+               activity: ActivityMeter | None = None) -> dict[str, float]:
+    """One optimizer step on ``batch`` (tensors already on the model's device); returns the losses.
+
+    ``activity``: also record each fusion input's spread across the batch and the gradient norm that
+    reached each encoder before clipping (:mod:`plop_deploy.activity`).
+    """
+    model = net.module if isinstance(net, DistributedDataParallel) else net
+    with branch_codes(model) as codes:
+        outputs = net(**model_inputs(batch))
     losses = plop_loss(outputs, batch, config, loss_config)
     optimizer.zero_grad(set_to_none=True)
     losses["total"].backward()
-    clip_gradients(net.module if isinstance(net, DistributedDataParallel) else net, GRAD_CLIP_NORM)
+    if activity is not None:
+        activity.add(code_spreads(codes, batch.get("nbr_mask")), "spread")
+        activity.add(encoder_grad_norms(model), "grad")
+    clip_gradients(model, GRAD_CLIP_NORM)
     optimizer.step()
     return {k: float(v.detach()) for k, v in losses.items()}
 
@@ -387,6 +398,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
                             num_workers=num_workers, collate_fn=collate)
         sums: dict[str, float] = {}
         seen = 0
+        activity = ActivityMeter()
         net.train()
         model.encoder_dtype = encoder_dtype(precision)
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{epochs}", total=steps_per_epoch, initial=in_epoch,
@@ -395,7 +407,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
             batch = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
             for group in optimizer.param_groups:
                 group["lr"] = scheduled_lr(lr, step, total_steps)
-            losses = train_step(net, optimizer, batch, config, loss_config)
+            losses = train_step(net, optimizer, batch, config, loss_config, activity)
             step += 1
             in_epoch += 1
             seen += 1
@@ -409,7 +421,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
         model.encoder_dtype = None  # validate (and save) the float32 graph that is exported
         if in_epoch >= steps_per_epoch:
             epoch, in_epoch = epoch + 1, 0
-        record: dict[str, Any] = {"epoch": epoch, "step": step, "train": {k: v / max(seen, 1) for k, v in sums.items()}}
+        record: dict[str, Any] = {"epoch": epoch, "step": step, "train": {k: v / max(seen, 1) for k, v in sums.items()},
+                                  "activity": activity.means()}
         if d.main:
             score = record["train"].get("total", math.inf)
             if val_set is not None and len(val_set):
@@ -465,6 +478,10 @@ def _epoch_line(record: dict[str, Any], config: PLOPConfig) -> str:
     k = config.num_modes
     parts = [f"epoch {record['epoch']} step {record['step']}",
              "train " + " ".join(f"{n}={v:.3f}" for n, v in record["train"].items())]
+    act = record.get("activity") or {}
+    if act:  # is each sensor read: code spread across the batch, gradient norm reaching each encoder
+        parts.append("spread " + " ".join(f"{k[7:]}={v:.3g}" for k, v in act.items() if k.startswith("spread_"))
+                     + " grad " + " ".join(f"{k[5:]}={v:.3g}" for k, v in act.items() if k.startswith("grad_")))
     if "val" in record:
         for who in ("ego", "nbr"):
             m, cv = record["val"][who], record["val"][f"{who}_cv"]
