@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from plop_runtime.config import PRESETS, PLOPConfig
-from plop_runtime.errors import PlopError
+from plop_runtime.errors import InputError, PlopError
+from plop_runtime.spec import ABLATIONS
 
 
 def _config(value: str) -> PLOPConfig:
@@ -122,6 +123,9 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, help="write a PNG of predictions here (with --checkpoint) and the "
                                                 "reliability diagram of the mode weights beside it "
                                                 "(<stem>_reliability.png; with --predictions, only that)")
+    p.add_argument("--ablate", default="", help="comma-separated inputs to replace by their neutral value, each "
+                                                "scored on the same samples: " + ", ".join(ABLATIONS) +
+                                                " (with --checkpoint)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--workers", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
@@ -131,8 +135,15 @@ def _eval_parser() -> argparse.ArgumentParser:
 def _run_eval(args: argparse.Namespace) -> None:
     from .evaluate import evaluate, evaluate_predictions, write_report
 
+    ablate = [a for a in args.ablate.split(",") if a.strip()] if args.ablate else []
+    unknown = [a for a in ablate if a not in ABLATIONS]
+    if unknown:
+        raise InputError(f"--ablate: unknown input(s) {unknown}; choose from {', '.join(ABLATIONS)}")
     if args.predictions:
         from .plots import reliability_path
+
+        if ablate:
+            raise InputError("--ablate re-runs the model: give --checkpoint, not --predictions")
 
         report = evaluate_predictions(args.predictions, args.data, args.split,
                                       reliability_plot=reliability_path(args.plot) if args.plot else None)
@@ -141,9 +152,9 @@ def _run_eval(args: argparse.Namespace) -> None:
     else:
         report = evaluate(args.data, args.checkpoint, split=args.split, batch_size=args.batch_size,
                           json_out=args.json, plot=args.plot, num_workers=args.workers,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, ablate=ablate)
     print(report["table"])
-    for key in ("json", "plot", "reliability_plot"):
+    for key in ("json", "plot", "reliability_plot", "strata_plot"):
         written = report.get(key) if key != "json" else args.json
         if written:
             print(f"wrote {written}")

@@ -37,6 +37,7 @@ from torch.utils.data import DataLoader, Dataset
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import DataError, InputError
 from plop_runtime.samples import check_sample_config, config_sample_key
+from plop_runtime.spec import ABLATIONS, ablate
 
 from .checkpoint import load_checkpoint
 from .data.dataset import collate, model_inputs
@@ -60,11 +61,20 @@ def open_split(data_dir: str | Path, split: str, config: PLOPConfig) -> Dataset:
 
 @torch.no_grad()
 def score_dataset(model: PLOP, dataset: Dataset, config: PLOPConfig, *, batch_size: int, num_workers: int = 0,
-                  progress: bool = False, desc: str = "eval", loss_config: LossConfig | None = None
-                  ) -> tuple[TrajectoryEvaluator, dict[str, float]]:
-    """Run ``model`` over ``dataset``; returns the filled evaluator and the mean losses per sample."""
+                  progress: bool = False, desc: str = "eval", loss_config: LossConfig | None = None,
+                  ablated: dict[str, TrajectoryEvaluator] | None = None) -> tuple[TrajectoryEvaluator, dict[str, float]]:
+    """Run ``model`` over ``dataset``; returns the filled evaluator and the mean losses per sample.
+
+    ``ablated``: evaluators keyed by names of :data:`plop_runtime.spec.ABLATIONS`, each filled with the
+    same samples scored with that input replaced by its neutral value (ground truth, masks and strata
+    unchanged).
+    """
     from tqdm import tqdm
 
+    ablated = {} if ablated is None else ablated
+    for name in ablated:
+        if name not in ABLATIONS:
+            raise InputError(f"unknown ablation {name!r}; choose from {sorted(ABLATIONS)}")
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
@@ -73,7 +83,8 @@ def score_dataset(model: PLOP, dataset: Dataset, config: PLOPConfig, *, batch_si
     seen = 0
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers, collate_fn=collate)
     for batch in tqdm(loader, desc=desc, disable=not progress, leave=False):
-        outputs = model(**model_inputs(batch, device))
+        inputs = model_inputs(batch, device)
+        outputs = model(**inputs)
         batch = {k: v.to(device) for k, v in batch.items() if isinstance(v, torch.Tensor)}
         losses = plop_loss(outputs, batch, config, loss_config)
         n = len(batch["command"])
@@ -81,6 +92,8 @@ def score_dataset(model: PLOP, dataset: Dataset, config: PLOPConfig, *, batch_si
             totals[key] = totals.get(key, 0.0) + float(value) * n
         seen += n
         evaluator.add_batch(outputs, batch)
+        for name, ev in ablated.items():
+            ev.add_batch(model(**ablate(inputs, name)), batch)
     model.train(was_training)
     return evaluator, {k: v / max(seen, 1) for k, v in totals.items()}
 
@@ -104,31 +117,94 @@ def write_report(path: str | Path, report: dict) -> Path:
 
 def evaluate(data_dir: str | Path, checkpoint: str | Path, *, split: str = "test", batch_size: int = 16,
              json_out: str | Path | None = None, plot: str | Path | None = None, num_workers: int = 0,
-             progress: bool = True) -> dict[str, Any]:
-    """Metrics of ``checkpoint`` on ``split`` of the dataset at ``data_dir``, beside constant velocity.
+             progress: bool = True, ablate: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
+    """Metrics of ``checkpoint`` on ``split`` of the dataset at ``data_dir``, beside the CV and CA baselines,
+    overall, by situation stratum and by number of agents.
 
     Returns {"checkpoint", "split", "samples", "step", "metrics": TrajectoryEvaluator.summary(),
     "loss": mean losses, "table": text}. json_out: write that report as JSON; plot: a PNG grid of
-    predictions (:func:`plop_deploy.plots.plot_samples`).
+    predictions (:func:`plop_deploy.plots.plot_samples`) and the per-stratum chart (``<stem>_strata.png``).
+    ablate: names of :data:`plop_runtime.spec.ABLATIONS` ("camera", "bev", "neighbours"): the same samples
+    scored with each input replaced by its neutral value; the report's "ablations" holds each one's
+    metrics and its change against the intact inputs per stratum (:func:`ablation_changes`).
     """
     model, meta = load_checkpoint(checkpoint)
     config = meta["config"]
     dataset = open_split(data_dir, split, config)
     if len(dataset) == 0:
         raise DataError(f"split {split!r} of {data_dir} has no samples; choose another --split")
+    ablated = {name: TrajectoryEvaluator(config) for name in ablate}
     evaluator, losses = score_dataset(model, dataset, config, batch_size=batch_size, num_workers=num_workers,
-                                      progress=progress, desc=f"eval {split}")
+                                      progress=progress, desc=f"eval {split}", ablated=ablated)
     report: dict[str, Any] = {"checkpoint": str(checkpoint), "data": str(data_dir), "split": split,
                               "samples": len(dataset), "step": meta.get("step"), "config": config.name,
                               "metrics": evaluator.summary(), "loss": losses, "table": evaluator.table()}
+    if ablate:
+        summaries = {name: ev.summary() for name, ev in ablated.items()}
+        report["ablations"] = {"inputs": {n: ABLATIONS[n].doc for n in summaries},
+                               "metrics": summaries, "changes": ablation_changes(report["metrics"], summaries)}
+        report["table"] += "\n\n" + ablation_table(report["ablations"]["changes"])
     if json_out is not None:
         report["json"] = str(write_report(json_out, report))
     if plot is not None:
-        from .plots import plot_samples, reliability_path
+        from .plots import plot_samples, plot_strata, reliability_path, strata_path
 
         report["plot"] = str(plot_samples(model, dataset, config, plot))
         report["reliability_plot"] = str(_reliability(report["metrics"], reliability_path(plot)))
+        report["strata_plot"] = str(plot_strata(report["metrics"], strata_path(plot)))
     return report
+
+
+# The figures an ablation is judged by: the top mode (followed by the car) and the best of K.
+ABLATION_METRICS = ("confADE", "minADE_{K}")
+
+
+def ablation_changes(intact: dict, ablated: dict[str, dict]) -> dict:
+    """Relative change (ablated / intact - 1) of :data:`ABLATION_METRICS`, per ablation, agent kind and
+    stratum ("all" plus each ``by_stratum`` entry): {ablation: {who: {stratum: {metric: change}}}}."""
+    k = intact["ks"][-1]
+    metrics = [m.format(K=k) for m in ABLATION_METRICS]
+    out: dict = {}
+    for name, summ in ablated.items():
+        for who in ("ego", "nbr"):
+            strata = {"all": (intact[who]["model"], summ[who]["model"])}
+            for stratum, sources in intact[who].get("by_stratum", {}).items():
+                other = summ[who].get("by_stratum", {}).get(stratum)
+                if other is not None:
+                    strata[stratum] = (sources["model"], other["model"])
+            out.setdefault(name, {})[who] = {
+                stratum: {"count": a.get("count"), **{m: _change(a.get(m), b.get(m)) for m in metrics}}
+                for stratum, (a, b) in strata.items()}
+    return out
+
+
+def _change(before: float | None, after: float | None) -> float:
+    if before is None or after is None or not before == before or not after == after or before == 0:
+        return float("nan")
+    return after / before - 1.0
+
+
+def ablation_table(changes: dict) -> str:
+    """Text tables of :func:`ablation_changes`: one per agent kind, rows = strata, a column per ablation and
+    metric, values in percent (+ = worse without that input)."""
+    from .metrics import format_table
+
+    parts = []
+    for who in ("ego", "nbr"):
+        columns: dict[str, dict[str, float]] = {}
+        rows: list[str] = []
+        for name, per_who in changes.items():
+            for stratum, values in per_who.get(who, {}).items():
+                if stratum not in rows:
+                    rows.append(stratum)
+                for metric, value in values.items():
+                    if metric != "count":
+                        columns.setdefault(f"{name} {metric} %", {})[stratum] = 100.0 * value
+        if columns:
+            parts.append(format_table(columns, rows, row_head="stratum", digits=1,
+                                      title=f"{'Ego' if who == 'ego' else 'Neighbours'}: change without each input "
+                                            "(%, + = worse; each input set to its neutral value)"))
+    return "\n\n".join(parts)
 
 
 def _reliability(metrics: dict, out: Path) -> Path:
@@ -138,6 +214,7 @@ def _reliability(metrics: dict, out: Path) -> Path:
 
 
 TRACK_ID_FIELD = "nbr_track_id"  # (N,) int64 per sample, -1 where no neighbour: matches "agent" entries
+SITUATION_FIELD = "situation"  # uint8 per sample, the strata bits (plop_deploy.data.situations); absent in old sets
 _TRUTH_FIELDS = ("ego_past", "ego_future", "ego_future_mask", "nbr_past", "nbr_mask", "nbr_future",
                  "nbr_future_mask", "scene", "frame", "command")
 
@@ -162,7 +239,8 @@ def _ground_truth(data_dir: str | Path, split: str) -> tuple[PLOPConfig, dict[tu
     reader = SampleReader(data_dir, split, sets[0] if sets else None)
     names = _scene_names(data_dir, split)
     has_ids = TRACK_ID_FIELD in reader.fields
-    fields = list(_TRUTH_FIELDS) + ([TRACK_ID_FIELD] if has_ids else [])
+    fields = list(_TRUTH_FIELDS) + ([TRACK_ID_FIELD] if has_ids else []) + (
+        [SITUATION_FIELD] if SITUATION_FIELD in reader.fields else [])
     table: dict[tuple[str, int, str], dict] = {}
     for batch in reader.iter_batches(256, fields):
         for b in range(len(batch["frame"])):
@@ -172,7 +250,9 @@ def _ground_truth(data_dir: str | Path, split: str) -> tuple[PLOPConfig, dict[tu
             table[(scene, frame, "ego")] = {"future": batch["ego_future"][b].astype(np.float64),
                                             "mask": batch["ego_future_mask"][b].astype(np.float64),
                                             "past": batch["ego_past"][b].astype(np.float64), "group": group,
-                                            "command": int(batch["command"][b])}
+                                            "command": int(batch["command"][b]),
+                                            "situation": (int(batch[SITUATION_FIELD][b]) if SITUATION_FIELD in batch
+                                                          else None)}
             for j in np.flatnonzero(present) if has_ids else ():
                 table[(scene, frame, str(int(batch[TRACK_ID_FIELD][b, j])))] = {
                     "future": batch["nbr_future"][b, j].astype(np.float64),
@@ -186,9 +266,11 @@ def _add_truth(evaluator: TrajectoryEvaluator, key: tuple[str, int, str], gt: di
     """Score one agent; pred (K, T, 2) relative to its current position."""
     origin = gt["past"][-1]  # ego: (0, 0); neighbour: its current ego-frame position
     ego = key[2] == "ego"
+    situation = gt.get("situation") if ego else None
     evaluator.add_agents("ego" if ego else "nbr", pred[None], prob[None], gt["future"][None], gt["mask"][None],
                          (gt["past"] - origin)[None], np.array([gt["group"]]), failed=np.array([failed]),
-                         commands=np.array([gt["command"]]) if ego else None)
+                         commands=np.array([gt["command"]]) if ego else None,
+                         situations=None if situation is None else np.array([situation]))
 
 
 def evaluate_predictions(predictions_json: str | Path, data_dir: str | Path, split: str = "test",

@@ -17,6 +17,8 @@ from plop_runtime.metrics import (AGENT_BINS, DEFAULT_KS, MISS_THRESHOLD_M, Metr
                                   agent_metrics, ca_steps, constant_acceleration, constant_velocity, format_table,
                                   group_label_key, means_from_coef, metric_names)
 
+from .data.situations import CA_MISS_FDE, STRATA, stratum_mask
+
 __all__ = ["AGENT_BINS", "DEFAULT_KS", "MISS_THRESHOLD_M", "MetricAccumulator",
            "TrajectoryEvaluator", "agent_metrics", "constant_acceleration", "constant_velocity", "default_ks", "format_table", "group_label_key",
            "means_from_coef", "metric_names"]
@@ -26,6 +28,26 @@ HEADLINE = ("minADE_1", "minFDE_1", "MR_1", "minADE_5", "minFDE_5", "MR_5", "min
             "minADE_{K}", "minFDE_{K}", "minMSD_{K}", "MR_{K}", "confADE", "confFDE", "weightFDE",
             "top1_is_best", "top_pi", "pi_entropy", "ECE_top",
             "minADE_{K}_x", "minADE_{K}_y", "minFDE_{K}_x", "minFDE_{K}_y", "count")
+
+
+# Strata every agent falls in by the constant-acceleration baseline: where it misses and where it is right.
+CA_STRATA = ("ca_miss", "ca_right")
+
+
+def ca_miss_mask(ca: np.ndarray, gt: np.ndarray, mask: np.ndarray, threshold: float = CA_MISS_FDE) -> np.ndarray:
+    """(M,) bool: the constant-acceleration prediction ``ca`` (M, 1, T, 2) ends more than ``threshold`` m
+    from the ground truth at the agent's last valid step (agents without a valid step: False)."""
+    valid = mask > 0.5  # (M, T)
+    has = valid.any(-1)
+    last = np.where(has, valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1), 0)  # (M,)
+    rows = np.arange(len(gt))
+    err = np.linalg.norm(ca[rows, 0, last] - gt[rows, last], axis=-1)  # (M,)
+    return has & (err > threshold)
+
+
+def _ratio(a: float, b: float) -> float:
+    """a / b, NaN where b is 0 or either is NaN (a stratum where the baseline is exact: stopped agents)."""
+    return a / b if b and a == a and b == b else float("nan")
 
 
 # The physics baselines scored beside the model: accumulator key and table label.
@@ -55,16 +77,23 @@ class TrajectoryEvaluator:
         self.acc = {who: {src: MetricAccumulator(self.ks) for src in SOURCES} for who in ("ego", "nbr")}
         self.ego_by_command = {name: {src: MetricAccumulator(self.ks) for src in SOURCES}
                                for name in config.commands}
+        # Situation strata (plop_deploy.data.situations): the ego's tags from the samples, and for ego and
+        # neighbours alike where the constant-acceleration baseline misses (FDE > 2 m) or not.
+        self.by_stratum = {who: {name: {src: MetricAccumulator(self.ks) for src in SOURCES}
+                                 for name in (STRATA if who == "ego" else ()) + CA_STRATA}
+                           for who in ("ego", "nbr")}
 
     def add_agents(self, who: str, means: np.ndarray, pi: np.ndarray, gt: np.ndarray, mask: np.ndarray,
                    past: np.ndarray, groups: np.ndarray, failed: np.ndarray | None = None,
-                   commands: np.ndarray | None = None) -> None:
+                   commands: np.ndarray | None = None, situations: np.ndarray | None = None) -> None:
         """Score M agents of kind ``who`` ("ego" or "nbr") for the model and for each of :data:`BASELINES`.
 
         means (M, K, T, 2), pi (M, K), gt (M, T, 2), mask (M, T), past (M, P, 2), all relative to
         each agent's current position (the last row of past); groups (M,) agents in the scene;
         failed (M,) bool: agents without a prediction (counted as missed, see plop_runtime.metrics);
-        commands (M,) int, ego only: the navigation command, for the per-command breakdown.
+        commands (M,) int, ego only: the navigation command, for the per-command breakdown;
+        situations (M,) uint8, ego only: the samples' situation bits (plop_deploy.data.situations), for
+        the per-stratum breakdown (the CA-miss strata need nothing: they come from the baseline).
         """
         self.acc[who]["model"].add(means, pi, gt, mask, groups, failed)
         horizon, dt = gt.shape[1], self.config.dt
@@ -72,6 +101,18 @@ class TrajectoryEvaluator:
                     "ca": constant_acceleration(past, horizon, dt, ca_steps(self.config))}  # (M, 1, T, 2)
         for src, pred in baseline.items():
             self.acc[who][src].add(pred, np.ones((len(pred), 1)), gt, mask, groups)
+        failed_m = np.zeros(len(means), bool) if failed is None else np.asarray(failed, bool).reshape(-1)
+        strata = {name: ca_miss_mask(baseline["ca"], gt, mask) if name == "ca_miss" else None for name in CA_STRATA}
+        strata["ca_right"] = ~strata["ca_miss"] & mask.astype(bool).any(-1)
+        if who == "ego" and situations is not None:
+            for name in STRATA:
+                strata[name] = stratum_mask(situations, name)
+        for name, sel in strata.items():
+            if sel is not None and sel.any():
+                accs = self.by_stratum[who][name]
+                accs["model"].add(means[sel], pi[sel], gt[sel], mask[sel], failed=failed_m[sel])
+                for src, pred in baseline.items():
+                    accs[src].add(pred[sel], np.ones((int(sel.sum()), 1)), gt[sel], mask[sel])
         if who == "ego" and commands is not None:
             commands = np.asarray(commands, np.int64).reshape(-1)
             failed = np.zeros(len(commands), bool) if failed is None else np.asarray(failed, bool).reshape(-1)
@@ -89,9 +130,11 @@ class TrajectoryEvaluator:
         groups = 1 + present.sum(-1)  # (B,)
         horizon = batch["ego_future"].shape[1]
         ego_past = _np(batch["ego_past"])  # (B, P, 2)
+        situations = batch["situation"].cpu().numpy() if "situation" in batch else None
         self.add_agents("ego", means_from_coef(_np(outputs["ego_coef"]), horizon, dt), _np(outputs["ego_pi"]),
                         _np(batch["ego_future"]), _np(batch["ego_future_mask"]),
-                        ego_past - ego_past[:, -1:], groups, commands=_np(batch["command"]).astype(np.int64))
+                        ego_past - ego_past[:, -1:], groups, commands=_np(batch["command"]).astype(np.int64),
+                        situations=situations)
         if present.any():
             nbr_past = _np(batch["nbr_past"])[present]  # (M, Pn, 2) absolute ego frame
             self.add_agents("nbr", means_from_coef(_np(outputs["nbr_coef"])[present], horizon, dt),
@@ -111,7 +154,32 @@ class TrajectoryEvaluator:
             out[who]["calibration"] = calibration
         out["ego"]["by_command"] = {name: {src: self._summary(acc) for src, acc in accs.items()}
                                     for name, accs in self.ego_by_command.items() if accs["model"].count}
+        for who in ("ego", "nbr"):
+            out[who]["by_stratum"] = {name: {src: self._summary(acc) for src, acc in accs.items()}
+                                      for name, accs in self.by_stratum[who].items() if accs["model"].count}
         return out
+
+    def strata_table(self, model_name: str = "PLOP") -> str:
+        """Per situation stratum: the top mode (confADE) and minADE_K beside CA and CV, and their ratio to CA."""
+        k = self.config.num_modes
+        parts = []
+        for who in ("ego", "nbr"):
+            rows = {}
+            for name, accs in self.by_stratum[who].items():
+                if not accs["model"].count:
+                    continue
+                m, cv, ca = (accs[src].summary() for src in SOURCES)
+                rows[name] = {"count": m["count"], f"{model_name} confADE": m["confADE"], "CA ADE": ca["minADE_1"],
+                              "CV ADE": cv["minADE_1"], "confADE / CA": _ratio(m["confADE"], ca["minADE_1"]),
+                              f"minADE_{k}": m[f"minADE_{k}"], f"minADE_{k} / CA": _ratio(m[f"minADE_{k}"], ca["minADE_1"]),
+                              "MR_1": m["MR_1"], "CA MR": ca["MR_1"]}
+            if rows:
+                heads = list(next(iter(rows.values())))
+                columns = {h: {name: row[h] for name, row in rows.items()} for h in heads}
+                parts.append(format_table(columns, list(rows), row_head="stratum",
+                                          title=f"{'Ego' if who == 'ego' else 'Neighbours'} by situation (ca_miss: CA "
+                                                f"FDE > {CA_MISS_FDE:g} m)"))
+        return "\n\n".join(parts)
 
     @staticmethod
     def _summary(acc: MetricAccumulator) -> dict[str, float]:
@@ -133,6 +201,9 @@ class TrajectoryEvaluator:
                     if accs["model"].count for src, label in (("model", model_name),) + BASELINES}
         if cmd_cols:
             parts.append(format_table(cmd_cols, cmd_rows, title="Ego by navigation command"))
+        strata = self.strata_table(model_name)
+        if strata:
+            parts.append(strata)
         group_cols = {}
         for who in ("ego", "nbr"):
             for src, name in (("model", model_name), ("cv", "CV")):

@@ -431,7 +431,8 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
                                                       loss_config=loss_config)
                 summary = evaluator.summary()
                 record["val"] = {"loss": val_losses, "ego": summary["ego"]["model"], "nbr": summary["nbr"]["model"],
-                                 "ego_cv": summary["ego"]["cv"], "nbr_cv": summary["nbr"]["cv"]}
+                                 "ego_cv": summary["ego"]["cv"], "nbr_cv": summary["nbr"]["cv"],
+                                 "ego_ca": summary["ego"]["ca"], "nbr_ca": summary["nbr"]["ca"]}
                 score = selection_score(record["val"], config.num_modes)
             record["score"] = score
             history.append(record)
@@ -485,8 +486,10 @@ def _epoch_line(record: dict[str, Any], config: PLOPConfig) -> str:
     if "val" in record:
         for who in ("ego", "nbr"):
             m, cv = record["val"][who], record["val"][f"{who}_cv"]
+            ca = record["val"].get(f"{who}_ca")
             parts.append(f"val {who} minADE_{k}={m[f'minADE_{k}']:.3f} confADE={m['confADE']:.3f} "
                          f"minFDE_{k}={m[f'minFDE_{k}']:.3f} MR_{k}={m[f'MR_{k}']:.3f} MR_1={m['MR_1']:.3f} "
                          f"top1=best {m['top1_is_best']:.2f} (CV ADE {cv['minADE_1']:.3f} FDE {cv['minFDE_1']:.3f} "
-                         f"MR {cv['MR_1']:.3f})")
+                         f"MR {cv['MR_1']:.3f}" + (f"; CA ADE {ca['minADE_1']:.3f} FDE {ca['minFDE_1']:.3f} "
+                                                  f"MR {ca['MR_1']:.3f}" if ca else "") + ")")
     return " | ".join(parts)

@@ -28,6 +28,8 @@ from plop_runtime.samples import SPLITS, SampleWriter, config_sample_key
 from plop_runtime.stream import InputBuilder
 from plop_runtime.tracks import TrackFrame, clean_detections, next_tick
 
+from .situations import light_ahead, situation
+
 log = logging.getLogger(__name__)
 
 DATASET_FORMAT = "plop-dataset"
@@ -84,6 +86,7 @@ def scene_samples(drive_log: DriveLog, config: PLOPConfig, stride: int) -> Itera
     tracks = [TrackFrame.from_detections(clean_detections(drive_log.detections(i))[0], drive_log.ego_pose[i], ticks[i])
               for i in range(n_frames)]
     n, t_len = cfg.max_neighbours, cfg.horizon
+    truth = drive_log.truth()  # the simulator's ground truth for the strata, None for a real car's log
     builder = InputBuilder(cfg)
     for i in range(max(chosen) + 1):
         try:
@@ -128,7 +131,7 @@ def scene_samples(drive_log: DriveLog, config: PLOPConfig, stride: int) -> Itera
                                 f"0..{cfg.num_seg_classes - 1}, got shape {labels.shape} max {labels.max()}")
             seg = resize_labels(labels, cfg)
 
-        yield {
+        sample = {
             "image": inputs.image_resized, "bev": feeds["bev"][0], "ego_past": feeds["ego_past"][0],
             "command": feeds["command"][0], "nbr_past": nbr_past, "nbr_mask": nbr_mask,
             "ego_future": ego_future, "ego_future_mask": ego_mask, "nbr_future": nbr_future,
@@ -136,6 +139,9 @@ def scene_samples(drive_log: DriveLog, config: PLOPConfig, stride: int) -> Itera
             "has_seg": np.bool_(labels is not None),
             "frame": np.int32(i),
         }
+        sample["situation"] = np.uint8(situation(sample, truth, i, cfg.dt))
+        sample["light_state"], sample["light_gap"] = light_ahead(truth, i)
+        yield sample
 
 
 def build_samples(dataset: str | Path, config: PLOPConfig | str, *, stride: int = 5,

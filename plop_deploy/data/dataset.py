@@ -18,7 +18,7 @@ from plop_runtime.samples import SampleReader, check_names
 from plop_runtime.spec import INPUT_NAMES
 
 # Stored dtype -> tensor dtype for training: images are normalised, labels become class indices.
-_LONG = ("command", "seg", "scene", "frame", "nbr_track_id")
+_LONG = ("command", "seg", "scene", "frame", "nbr_track_id", "situation", "light_state")
 
 
 class PLOPDataset(Dataset):
@@ -27,8 +27,8 @@ class PLOPDataset(Dataset):
     Per sample: image float32 (3, H, W) normalised as the runtime does; bev float32 (5, F, X, Y);
     ego_past (P, 2), nbr_past (N, Pn, 2), nbr_mask (N,), ego_future (T, 2), ego_future_mask (T,),
     nbr_future (N, T, 2), nbr_future_mask (N, T), has_seg () float32; command (), seg (H, W),
-    nbr_track_id (N,) (-1 for empty rows), scene (), frame () int64. ``fields`` restricts what is
-    loaded (default all).
+    nbr_track_id (N,) (-1 for empty rows), situation () (the strata bits), scene (), frame () int64.
+    ``fields`` restricts what is loaded (default all).
     """
 
     def __init__(self, dataset: str | Path | SampleReader, split: str = "train",

@@ -11,6 +11,10 @@ Layout of one scene folder ``DATASET/logs/<scene>/``::
     lidar/000000.npy  (M, 4) float32 x, y, z, intensity in the ego frame, one file per frame
     camera/000000.jpg the camera frame at native resolution (stored as a normal image file)
     seg/000000.png    uint8 class ids over config.SEG_CLASSES, same size as the camera (optional)
+    truth.npz         ground truth a simulator knows and a car does not record (optional): one (F,)
+                      float64 column per field, e.g. the synthetic generator's ego situation (speed,
+                      acceleration, the next stop line and light on its route, its leader); read by
+                      the evaluation's situation strata (plop_deploy.data.situations), never by the model
 """
 
 from __future__ import annotations
@@ -47,9 +51,18 @@ class DriveLogWriter:
         self._cmd: list[int] = []
         self._det: list[tuple[int, Detections]] = []
         self._has_seg = False
+        self._truth: dict[str, list[float]] = {}
 
-    def add(self, frame: Frame, seg: np.ndarray | None = None) -> None:
+    def add(self, frame: Frame, seg: np.ndarray | None = None, truth: dict[str, float] | None = None) -> None:
+        """Record one frame; ``truth``: that frame's ground-truth fields (the same fields every frame)."""
         i = len(self._t)
+        if truth is not None:
+            if i and set(truth) != set(self._truth):
+                raise DataError(f"frame {i}: truth fields {sorted(truth)} differ from the log's {sorted(self._truth)}")
+            for key, value in truth.items():
+                self._truth.setdefault(key, []).append(float(value))
+        elif self._truth:
+            raise DataError(f"frame {i}: no truth, but earlier frames of this log have it")
         if self._t and frame.timestamp <= self._t[-1]:
             raise DataError(f"frame {i}: timestamp {frame.timestamp} is not after {self._t[-1]}")
         self._t.append(float(frame.timestamp))
@@ -80,6 +93,8 @@ class DriveLogWriter:
         np.savez(self.folder / "detections.npz", frame=np.concatenate(frames or [np.zeros(0, np.int32)]),
                  track_id=np.concatenate(ids or [np.zeros(0, np.int64)]), cls=np.concatenate(cls or [np.zeros(0, np.int8)]),
                  state=np.concatenate(state or [np.zeros(0, np.int8)]), box=np.concatenate(box or [np.zeros((0, 5), np.float32)]))
+        if self._truth:
+            np.savez(self.folder / "truth.npz", **{k: np.asarray(v, np.float64) for k, v in self._truth.items()})
         meta = {"format": LOG_FORMAT, "version": LOG_VERSION, "scene": self.scene, "source": self.source,
                 "hz": self.hz, "num_frames": len(self._t), "camera": self.camera, "has_seg": self._has_seg,
                 "commands": list(self.commands)}
@@ -139,6 +154,18 @@ class DriveLog:
     @property
     def commands(self) -> tuple[str, ...]:
         return tuple(self.meta.get("commands", COMMANDS))
+
+    def truth(self) -> dict[str, np.ndarray] | None:
+        """The log's ground-truth columns (each (F,) float64), or None when it has none (a real car's log)."""
+        path = self.folder / "truth.npz"
+        if not path.is_file():
+            return None
+        with np.load(path) as t:
+            table = {k: t[k] for k in t.files}
+        bad = [k for k, v in table.items() if v.shape != (self.num_frames,)]
+        if bad:
+            raise DataError(f"{path}: columns {bad} do not have one value per frame ({self.num_frames})")
+        return table
 
     def detections(self, i: int) -> Detections:
         a, b = self._det_index[i], self._det_index[i + 1]

@@ -14,7 +14,10 @@ image uint8 (H, W, 3) RGB as :func:`plop_runtime.image.resize_image` returns it;
 float32 (N,); ego_future float32 (T, 2) in the current ego frame; ego_future_mask float32 (T,);
 nbr_future float32 (N, T, 2) relative to each neighbour's current position, current ego-frame
 axes; nbr_future_mask float32 (N, T); nbr_track_id int64 (N,) the neighbours' track ids (-1 for
-empty rows); seg uint8 (H, W) class ids (0 where none); has_seg bool;
+empty rows); seg uint8 (H, W) class ids (0 where none); has_seg bool; situation uint8 the evaluation
+strata the sample belongs to, as bits (plop_deploy.data.situations; 128 = not tagged); light_state
+int8 and light_gap float32 the first light on the ego's route within 80 m (0 none, 1 green, 2 yellow,
+3 red; m from the front bumper; -1 and NaN where the source has no ground truth);
 scene int32 (index into the split's scene list in dataset.json); frame int32 (frame index in the
 scene's drive log). N = config.max_neighbours, rows beyond the present neighbours are zero with
 mask 0.
@@ -36,7 +39,11 @@ from .spec import INPUT_NAMES
 
 SHARD_SIZE = 256
 # Fields a writer may be given without: filled with this value (sample sets made without track ids).
-FIELD_DEFAULTS = {"nbr_track_id": -1}
+# situation: the evaluation strata of plop_deploy.data.situations as bits; 128 = not tagged (a sample set
+# written without them), which puts the sample in no situation stratum rather than in "free".
+# light_state / light_gap: the first light on the ego's route (plop_deploy.data.situations; -1 / NaN where the
+# source has no ground truth).
+FIELD_DEFAULTS = {"nbr_track_id": -1, "situation": 128, "light_state": -1, "light_gap": np.nan}
 SPLITS = ("train", "val", "test")
 BUILD_HINT = "run `plop-data build --data DIR --config X`"
 
@@ -94,6 +101,9 @@ def sample_fields(config: PLOPConfig) -> dict[str, tuple[str, tuple[int, ...]]]:
         "nbr_track_id": ("int64", (n,)),
         "seg": ("uint8", (h, w)),
         "has_seg": ("bool", ()),
+        "situation": ("uint8", ()),
+        "light_state": ("int8", ()),
+        "light_gap": ("float32", ()),
         "scene": ("int32", ()),
         "frame": ("int32", ()),
     }

@@ -56,6 +56,7 @@ class SimFrame:
     solids: Solids
     ego_lane: int
     ego_s: float
+    truth: dict[str, float]  # Traffic.ego_truth: the ego's situation (the log's truth table)
 
 
 @dataclass
@@ -125,8 +126,9 @@ def _run(lay: Layout, traffic: Traffic, camera: Camera, lidar: Lidar, rng: np.ra
         if render:
             image, label = camera.render(lay, world, pose)
         ego = traffic.vehicles[traffic.ego_id]
-        yield SimFrame(f, round(f * DT, 6), pose, traffic.ego_command(), sweep, _detections(traffic, pose), image, label,
-                       ego_frame, ego.lane, ego.s)
+        command = traffic.ego_command()
+        yield SimFrame(f, round(f * DT, 6), pose, command, sweep, _detections(traffic, pose), image, label,
+                       ego_frame, ego.lane, ego.s, traffic.ego_truth())
         traffic.step()
 
 
@@ -158,7 +160,8 @@ def write_scene(out: str | Path, seed: int, index: int, frames: int = 200,
     _prepare(folder)
     writer = DriveLogWriter(folder, scene.scene_id, SOURCE, scene.camera.intrinsics, hz=1.0 / DT)
     for fr in scene.frames:
-        writer.add(Frame(fr.timestamp, fr.pose, fr.lidar, fr.detections, fr.image, fr.command), seg=fr.label)
+        writer.add(Frame(fr.timestamp, fr.pose, fr.lidar, fr.detections, fr.image, fr.command), seg=fr.label,
+                   truth=fr.truth)
     writer.close()
     junction = scene.layout.junctions[0].control if scene.layout.junctions else None
     meta = {"generator": "plop_deploy.data.synth", "version": GENERATOR_VERSION, "seed": int(seed), "index": int(index),

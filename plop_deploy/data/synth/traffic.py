@@ -37,6 +37,9 @@ STOP_DECEL = 3.5  # m/s2, a vehicle that would need more to stop at a yellow lig
 TWO_WHEELER, CAR, TRUCK = (AGENT_CLASSES.index(n) for n in ("two_wheeler", "car", "truck"))
 PARKED, STOPPED, DYNAMIC = (AGENT_STATES.index(n) for n in ("parked", "stopped", "dynamic"))
 STOPPED_SPEED = 0.5  # m/s, below it a moving vehicle is reported as stopped
+TRUTH_RANGE = 80.0  # m of route ahead that Traffic.ego_truth looks at
+STOP_CONTROLS = ("none", "light", "stop", "yield", "priority")  # ego_truth's stop_control codes
+LIGHT_STATES = ("none", "green", "yellow", "red")  # ego_truth's light state codes
 
 # class -> (length, width, height) ranges in m; IDM (a max accel, b comfortable decel, T headway s, s0 gap m);
 # desired speed factor range against the speed limit.
@@ -397,6 +400,43 @@ class Traffic:
                 return self.lanes[nxt].turn
             dist += self.lanes[nxt].length
         return "follow"
+
+    def ego_truth(self, horizon_m: float = TRUTH_RANGE) -> dict[str, float]:
+        """What the ego's situation is, from the simulation (the drive log's ``truth`` table; the sensors
+        do not see this directly): its speed and acceleration; the first stop line on its route within
+        ``horizon_m`` that it has not been cleared to pass (control code of :data:`STOP_CONTROLS`, the
+        light's state code of :data:`LIGHT_STATES`, distance from the front bumper); the first light on
+        its route within ``horizon_m`` whatever its clearance (state, distance); the leader on its route
+        (track id, bumper gap, speed, acceleration; id -1 and gap inf when none within ``horizon_m``).
+        Call after :meth:`ego_command`, which has already extended the route (no random draw here)."""
+        e = self.vehicles[self.ego_id]
+        path = [(lane, off) for lane, off in self._path(e) if off <= horizon_m]
+        stop_code, stop_state, stop_gap = 0, 0, np.inf
+        light_state, light_gap = 0, np.inf
+        for lane_id, off in path:
+            for st in self.lanes[lane_id].stops:
+                gap = off + st.s - e.length / 2
+                if gap < -1.0 or gap > horizon_m:
+                    continue
+                state = LIGHT_STATES.index(st.signal.state(st.group, self.t)) if st.control == "light" else 0
+                if st.control == "light" and light_gap == np.inf:
+                    light_state, light_gap = state, gap
+                if st.id not in e.cleared and stop_gap == np.inf:
+                    stop_code, stop_state, stop_gap = STOP_CONTROLS.index(st.control), state, gap
+        occupancy: dict[int, list[Vehicle]] = {}
+        for w in self.vehicles.values():
+            if not w.parked and w.id != e.id:
+                occupancy.setdefault(w.lane, []).append(w)
+        lead_id, lead_gap, lead_v, lead_a = -1, np.inf, 0.0, 0.0
+        for lane_id, off in path:
+            ahead = [(off + w.s, w) for w in occupancy.get(lane_id, ()) if off + w.s > 0]
+            if ahead:
+                pos, w = min(ahead, key=lambda t: t[0])
+                lead_id, lead_gap, lead_v, lead_a = w.id, pos - (e.length + w.length) / 2, w.v, w.acc
+                break
+        return {"speed": e.v, "accel": e.acc, "stop_control": stop_code, "stop_light": stop_state, "stop_gap": stop_gap,
+                "light_state": light_state, "light_gap": light_gap, "lead_id": lead_id, "lead_gap": lead_gap,
+                "lead_speed": lead_v, "lead_accel": lead_a}
 
     def others(self) -> list[Vehicle]:
         return [w for w in self.vehicles.values() if w.id != self.ego_id]
