@@ -9,7 +9,7 @@ implementations interleaved (same load for both): the newest sweep reduced to ce
 ``image_resize`` settings) and normalise, a whole ``InputBuilder.push + build`` (each resize
 setting, back to back and after idle gaps), and the post-processing (output checks, ranking and sampling of
 the ego and 10 neighbours on engine-shaped outputs). "NumPy form" rows run what an install
-without a C compiler runs (``plop_runtime.native``). The previous implementations are the
+without a C compiler runs (``plop_runtime.tick_loops``). The previous implementations are the
 references kept in ``tests/runtime/test_bev.py`` and ``test_preprocess.py`` (which prove the
 outputs bit-identical). Prints median and minimum ms of each, the cores and the load average.
 ``--in-loop BUNDLE`` times each step inside ``Predictor.step`` instead, with the bundle's engine
@@ -45,13 +45,13 @@ def _time(fn, reps: int, gap_s: float = 0.0) -> tuple[float, float]:
 @contextlib.contextmanager
 def numpy_forms():
     """Run the tick's NumPy forms (what an install without a C compiler runs) inside the block."""
-    from plop_runtime import native
+    from plop_runtime import tick_loops
 
-    kernels, native.kernels = native.kernels, None
+    compiled, tick_loops.compiled = tick_loops.compiled, None
     try:
         yield
     finally:
-        native.kernels = kernels
+        tick_loops.compiled = compiled
 
 
 def in_loop(args: argparse.Namespace) -> None:

@@ -243,7 +243,7 @@ def main() -> None:
         f"Machine: {cpu['model']}, {cpu['logical_cpus']} logical CPUs, flags: {', '.join(cpu['flags']) or 'none'}; "
         f"clock {m.get('clock_ghz')} GHz ({m.get('clock_source')}); the tick's loops (sweep cells, BEV "
         f"binning, image normalisation, track windows, output checks and ranking, class map) ran "
-        f"{m.get('tick_kernels', 'numpy')} (`plop_runtime.native`). "
+        f"{m.get('tick_kernels', 'numpy')} (`plop_runtime.tick_loops`). "
         f"Settings: {s['threads']} threads pinned to cores {s['cores']}, warm-up {s['warmup']} s, "
         f"{s['duration']} s measured per case and mode in {s.get('repeats', 1)} alternating windows "
         f"(end to end, engine only, end to end, ...; FPS = median of the windows, spread = min-max), "

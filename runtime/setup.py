@@ -2,14 +2,14 @@
 ranking, class map (the rest: pyproject.toml).
 
 ``optional=True``: where no C compiler is available the package still installs and runs the NumPy
-forms (bit-identical, about 0.9 ms a tick slower at the paper preset; ``plop_runtime.native.TICK_KERNELS``
+forms (bit-identical, about 0.9 ms a tick slower at the paper preset; ``plop_runtime.tick_loops.FORM``
 says which runs and ``plop-bench`` reports it).
 """
 
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension(
-    "plop_runtime._kernels", ["plop_runtime/_kernels.c"], optional=True,
+    "plop_runtime._tick", ["plop_runtime/_tick.c"], optional=True,
     # No fused multiply-add, no fast-math: each product and sum rounds as NumPy's do (-O3's
     # vectorisation keeps IEEE results per element and never reorders a sum without fast-math).
     extra_compile_args=["-O3", "-ffp-contract=off", "-fno-fast-math", "-std=c11"])])

@@ -27,7 +27,7 @@ from functools import cached_property
 
 import numpy as np
 
-from . import native
+from . import tick_loops
 from .config import PLOPConfig
 from .errors import InputError
 from .frames import Detections
@@ -132,7 +132,7 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
     box = np.asarray(detections.box, np.float64).reshape(-1, 5)
     ok = valid_boxes(box)
     stats.detections_invalid = int(len(box) - ok.sum())
-    if native.kernels is not None:  # the compiled loop counts the drops and places the box points itself
+    if tick_loops.compiled is not None:  # the compiled loop counts the drops and places the box points itself
         return _cells_compiled(pts, box[ok], np.asarray(detections.cls, np.int64)[ok],
                                np.asarray(detections.state, np.int64)[ok], stats, config)
     corners = box_points(box[ok]).reshape(-1, 2)  # (M*5, 2)
@@ -182,7 +182,7 @@ def frame_cells(lidar: np.ndarray, detections: Detections, config: PLOPConfig) -
 
 def _cells_compiled(pts: np.ndarray, boxes: np.ndarray, cls: np.ndarray, state: np.ndarray, stats: SweepStats,
                     config: PLOPConfig) -> tuple[FrameCells, SweepStats]:
-    """frame_cells's reduction in C (plop_runtime/_kernels.c): the same sums in the same order.
+    """frame_cells's reduction in C (plop_runtime/_tick.c): the same sums in the same order.
 
     boxes (K, 5) are the valid boxes; their five points each are placed in C with box_points's
     arithmetic, from NumPy's cosine and sine of the yaw (computed here, as box_points does).
@@ -194,7 +194,7 @@ def _cells_compiled(pts: np.ndarray, boxes: np.ndarray, cls: np.ndarray, state: 
     rows = np.empty((nx * ny, 6), np.float64)  # (G, 6) at most every capture cell
     codes = np.empty((nx * ny, 2), np.int8)
     counts = np.zeros(3, np.int64)
-    m = native.kernels.cells(pts, pts.shape[1], boxes, np.cos(boxes[:, 2]), np.sin(boxes[:, 2]), cls, state,
+    m = tick_loops.compiled.cells(pts, pts.shape[1], boxes, np.cos(boxes[:, 2]), np.sin(boxes[:, 2]), cls, state,
                              float(config.lidar_ground_z), x0, y0, float(config.bev_cell), nx, ny, rows, codes, counts)
     stats.non_finite, stats.ground, stats.out_of_range = (int(v) for v in counts)
     if m == 0:
@@ -261,9 +261,9 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     bit-identical (``tests/runtime/test_bev.py`` checks it against the frame-by-frame form), at a
     fraction of the per-frame NumPy call overhead (about 20 calls per frame before).
 
-    The binning runs compiled (``plop_runtime/_kernels.c``, the same float64 operations cell by
+    The binning runs compiled (``plop_runtime/_tick.c``, the same float64 operations cell by
     cell: 0.11 ms at the paper preset, zero fill included, where the NumPy form takes 0.50) where the package was built
-    with a C compiler, in NumPy otherwise (:data:`plop_runtime.native.TICK_KERNELS` says which).
+    with a C compiler, in NumPy otherwise (:data:`plop_runtime.tick_loops.FORM` says which).
     Both give the same bits.
     """
     f = config.bev_frames
@@ -276,7 +276,7 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
         raise InputError(f"BEV out buffer must be C-contiguous float32 {(5, f, nx, ny)}, got {out.dtype} {out.shape}")
     current_pose = np.asarray(current_pose, np.float64)
     parts = [(k, entry) for k, entry in enumerate(history) if entry is not None and len(entry[0])]
-    if not parts or native.kernels is None:  # the compiled binning zeroes each frame's block itself
+    if not parts or tick_loops.compiled is None:  # the compiled binning zeroes each frame's block itself
         out.fill(0.0)
     if not parts:
         return out
@@ -287,13 +287,13 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     ct, st = np.cos(at), np.sin(at)
     dx, dy = poses[:, 0] - xt, poses[:, 1] - yt
     tx, ty = ct * dx + st * dy, -st * dx + ct * dy  # (P,)
-    if native.kernels is not None:
+    if tick_loops.compiled is not None:
         return _render_compiled(parts, c, s, tx, ty, config, out)
     return _render_numpy(parts, c, s, tx, ty, config, out)
 
 
 def _render_compiled(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -> np.ndarray:
-    """render_stack's binning in C (plop_runtime/_kernels.c): the same arithmetic, cell by cell."""
+    """render_stack's binning in C (plop_runtime/_tick.c): the same arithmetic, cell by cell."""
     nx, ny = config.bev_size
     rows = np.concatenate([cells.packed for _, (cells, _) in parts])  # (M, 6) every kept frame's cells
     starts = np.zeros(len(parts) + 1, np.int64)  # (P + 1,) frame p is rows starts[p]:starts[p + 1]
@@ -301,7 +301,7 @@ def _render_compiled(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -
     slots = np.array([k for k, _ in parts], np.int64)  # (P,)
     occ = np.empty(len(rows), np.int64)  # (M,) at most one bin per cell
     lid = np.empty(len(rows), np.float64)
-    rest = native.kernels.render(out, rows, starts, slots, c, s, tx, ty, nx, ny, config.bev_x_range[0],
+    rest = tick_loops.compiled.render(out, rows, starts, slots, c, s, tx, ty, nx, ny, config.bev_x_range[0],
                                  config.bev_y_range[0], config.bev_cell, _log1p_table(), occ, lid)
     if rest:  # lidar counts beyond the table (thousands of points in one bin)
         out.reshape(5, -1)[4, occ[:rest]] = np.log1p(lid[:rest])

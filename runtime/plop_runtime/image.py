@@ -13,7 +13,7 @@ import functools
 import cv2
 import numpy as np
 
-from . import native
+from . import tick_loops
 from .config import PLOPConfig
 from .errors import InputError
 
@@ -100,8 +100,8 @@ def normalise_image(resized: np.ndarray, config: PLOPConfig, out: np.ndarray | N
     # with no split planes (0.09 ms at 224 x 400 where split + cv2.LUT take 0.15).
     mean, std = tuple(config.image_mean), tuple(config.image_std)
     img = np.ascontiguousarray(img)
-    if native.kernels is not None and out.flags.c_contiguous:
-        native.kernels.normalise(out, img, _stacked_tables(mean, std))
+    if tick_loops.compiled is not None and out.flags.c_contiguous:
+        tick_loops.compiled.normalise(out, img, _stacked_tables(mean, std))
         return out
     planes = cv2.split(img)  # 3 x (H, W) uint8
     for c, table in enumerate(_normalise_tables(mean, std)):

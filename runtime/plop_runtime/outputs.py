@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from . import native, poly
+from . import poly, tick_loops
 from .errors import InputError
 from .geometry import ego_to_world
 from .health import HealthReport
@@ -47,7 +47,7 @@ def check_outputs(coef: np.ndarray, sigma: np.ndarray, pi: np.ndarray) -> tuple[
     a = pi.shape[0]
     if a and _compiled(coef, sigma, pi) and pi.ndim == 2 and pi.shape[1] and coef.size and sigma.size:
         # The fast path compiled: one pass, the same decision as the reductions below (same sums).
-        if native.kernels.check(coef, sigma, pi, pi.shape[1], PI_TOLERANCE):
+        if tick_loops.compiled.check(coef, sigma, pi, pi.shape[1], PI_TOLERANCE):
             return np.zeros(a, bool), []
     elif a:  # the fast path, every tick: ufunc reductions straight, no Python-level wrappers
         sums = _add(pi, axis=-1, dtype=np.float64)  # (A,)
@@ -74,7 +74,7 @@ def check_outputs(coef: np.ndarray, sigma: np.ndarray, pi: np.ndarray) -> tuple[
 
 def _compiled(*arrays: np.ndarray) -> bool:
     """The compiled output loops apply: built, and every array float32 and C-contiguous (the engines' outputs)."""
-    return native.kernels is not None and all(
+    return tick_loops.compiled is not None and all(
         isinstance(x, np.ndarray) and x.dtype == np.float32 and x.flags.c_contiguous for x in arrays)
 
 
@@ -240,7 +240,7 @@ class OutputDecoder:
         coef (A, K, 2, D), sigma (A, K, 2, T), pi (A, K), origins (A, 2).
         Returns ranked coef (A, K, 2, D), pi (A, K), means (A, K, T, 2), sigmas (A, K, T, 2), float64.
         A mean is ``((c_0 b_0 + c_1 b_1) + ...) + origin`` with products and sums in that order (not a
-        BLAS product, whose order is the library's): compiled (``plop_runtime/_kernels.c``) for
+        BLAS product, whose order is the library's): compiled (``plop_runtime/_tick.c``) for
         float32 outputs, NumPy otherwise, the same bits either way.
         """
         origins = np.asarray(origins, np.float64)
@@ -249,7 +249,7 @@ class OutputDecoder:
             t = self._basis_t.shape[1]
             if sigma.shape == (a, k, 2, t) and pi.shape == (a, k) and origins.shape == (a, 2) and d == self._basis_t.shape[0]:
                 out = (np.empty((a, k, 2, d)), np.empty((a, k)), np.empty((a, k, t, 2)), np.empty((a, k, t, 2)))
-                native.kernels.decode(coef, sigma, pi, np.ascontiguousarray(origins), self._basis_t, a, k, d, t, *out)
+                tick_loops.compiled.decode(coef, sigma, pi, np.ascontiguousarray(origins), self._basis_t, a, k, d, t, *out)
                 return out
         order = rank_modes(pi)  # (A, K)
         rows = np.arange(order.shape[0])[:, None]  # (A, 1)
@@ -282,16 +282,16 @@ def seg_classes(seg_logits: np.ndarray, out: np.ndarray | None = None) -> np.nda
     """Class-id mask (H, W) uint8 from logits (C, H, W); ``out`` is reused when given.
 
     np.argmax's answer (first maximum; a NaN counts as the maximum): compiled where the runtime was
-    built with its tick loops (``plop_runtime/_kernels.c``: one contiguous pass per class plane,
+    built with its tick loops (``plop_runtime/_tick.c``: one contiguous pass per class plane,
     0.1-0.2 ms at 224 x 400 against NumPy's strided 1.5-2 ms), NumPy otherwise.
     """
     logits = np.asarray(seg_logits)
-    compiled = (native.kernels is not None and logits.dtype == np.float32 and logits.ndim == 3
+    compiled = (tick_loops.compiled is not None and logits.dtype == np.float32 and logits.ndim == 3
                 and 1 <= logits.shape[0] <= 256 and logits[0].size > 0)
     if compiled and (out is None or (out.shape == logits.shape[1:] and out.dtype == np.uint8 and out.flags.c_contiguous)):
         if out is None:
             out = np.empty(logits.shape[1:], np.uint8)  # (H, W)
-        native.kernels.argmax(out, np.ascontiguousarray(logits), logits.shape[0])
+        tick_loops.compiled.argmax(out, np.ascontiguousarray(logits), logits.shape[0])
         return out
     ids = np.argmax(logits, axis=0)  # (H, W)
     if out is None or out.shape != ids.shape:

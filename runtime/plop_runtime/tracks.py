@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import native
+from . import tick_loops
 from .bev import valid_boxes
 from .config import PLOPConfig
 from .errors import FrameRateError
@@ -162,7 +162,7 @@ def encode_ego_past(ticks: np.ndarray, poses: np.ndarray, current_pose: np.ndarr
     known = np.zeros((1, p), bool)
     xy[0, slot[inside]] = np.asarray(poses, np.float64)[inside, :2]
     known[0, slot[inside]] = True
-    if native.kernels is not None:
+    if tick_loops.compiled is not None:
         past, gaps = _fill_compiled(xy, known, current_tick, first_tick, current_pose, config)
         return past[0], gaps  # (P, 2)
     gaps = _count_gaps(known, current_tick, first_tick)
@@ -192,10 +192,10 @@ def encode_nbr_past(frames: list[TrackFrame], track_ids: np.ndarray, current_tic
     xy = np.zeros((n, pn, 2))
     known = np.zeros((n, pn), bool)
     oldest = current_tick - pn + 1
-    if native.kernels is not None and n:
+    if tick_loops.compiled is not None and n:
         window = tuple((frame.tick - oldest, frame.track_id, frame.world) for frame in frames
                        if 0 <= frame.tick - oldest < pn)
-        native.kernels.lookup(np.ascontiguousarray(track_ids, np.int64), window, xy, known)
+        tick_loops.compiled.lookup(np.ascontiguousarray(track_ids, np.int64), window, xy, known)
         return _fill_compiled(xy, known, current_tick, first_tick, current_pose, config)  # (n, Pn, 2)
     for frame in frames:
         slot = frame.tick - oldest
@@ -208,7 +208,7 @@ def encode_nbr_past(frames: list[TrackFrame], track_ids: np.ndarray, current_tic
 
 def _fill_compiled(xy: np.ndarray, known: np.ndarray, current_tick: int, first_tick: int, current_pose: np.ndarray,
                    config: PLOPConfig) -> tuple[np.ndarray, int]:
-    """_count_gaps, fill_gaps and world_to_ego of a window (n, L, 2) in C (plop_runtime/_kernels.c).
+    """_count_gaps, fill_gaps and world_to_ego of a window (n, L, 2) in C (plop_runtime/_tick.c).
 
     The same float64 operations in the same order; the yaw's cosine and sine are NumPy's, as in
     world_to_ego. Returns the window in the current ego frame (n, L, 2) and the gap count.
@@ -218,7 +218,7 @@ def _fill_compiled(xy: np.ndarray, known: np.ndarray, current_tick: int, first_t
     c, s = np.cos(pose[2]), np.sin(pose[2])  # in the pose's own dtype, as world_to_ego takes them
     out = np.empty(xy.shape)
     first_slot = int(first_tick - (current_tick - length + 1))  # steps before it are warm-up
-    gaps = native.kernels.tracks(xy, known, length, config.gap_fill == "linear", first_slot, float(c), float(s),
+    gaps = tick_loops.compiled.tracks(xy, known, length, config.gap_fill == "linear", first_slot, float(c), float(s),
                                  float(pose[0]), float(pose[1]), out)
     return out, gaps
 

@@ -14,20 +14,46 @@ import os  # noqa: E402
 import pytest  # noqa: E402
 
 
-@pytest.fixture(params=["compiled", "numpy"])
-def tick_kernels(request, monkeypatch):
-    """Run a test with the compiled tick loops (plop_runtime/_kernels.c) and with their NumPy forms.
+def _require_compiled() -> None:
+    """Skip without a built tick extension, or fail where PLOP_REQUIRE_COMPILED=1 (CI sets it, so a
+    build that silently lost the extension is caught)."""
+    from plop_runtime import tick_loops
 
-    Without a built extension the "compiled" case is skipped, or fails where
-    PLOP_REQUIRE_COMPILED=1 (CI sets it, so a build that silently lost the extension is caught).
-    """
-    from plop_runtime import native
+    if tick_loops.compiled is None:
+        if os.environ.get("PLOP_REQUIRE_COMPILED") == "1":
+            pytest.fail("plop_runtime._tick is not built (PLOP_REQUIRE_COMPILED=1): reinstall the runtime "
+                        "with a C compiler (pip install -e ./runtime)")
+        pytest.skip("plop_runtime._tick not built (no C compiler at install time)")
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def tick_form(request, monkeypatch):
+    """Run a test with the compiled tick loops (plop_runtime/_tick.c) and with their NumPy forms, each
+    checked against what the test itself expects. Without a built extension the "compiled" case is
+    skipped (or fails: :func:`_require_compiled`)."""
+    from plop_runtime import tick_loops
 
     if request.param == "numpy":
-        monkeypatch.setattr(native, "kernels", None)
-    elif native.kernels is None:
-        if os.environ.get("PLOP_REQUIRE_COMPILED") == "1":
-            pytest.fail("plop_runtime._kernels is not built (PLOP_REQUIRE_COMPILED=1): reinstall the runtime "
-                        "with a C compiler (pip install -e ./runtime)")
-        pytest.skip("plop_runtime._kernels not built (no C compiler at install time)")
+        monkeypatch.setattr(tick_loops, "compiled", None)
+    else:
+        _require_compiled()
     return request.param
+
+
+@pytest.fixture
+def compiled_and_numpy(monkeypatch):
+    """For a test that compares the compiled tick loops with their NumPy forms: ``compiled_and_numpy(fn)``
+    returns ``(fn() compiled, fn() in NumPy)``, the compiled form being the one under test and the
+    NumPy form its reference. Each comparison runs once; without a built extension the test is
+    skipped (or fails: :func:`_require_compiled`)."""
+    from plop_runtime import tick_loops
+
+    _require_compiled()
+
+    def run(fn):
+        got = fn()
+        with monkeypatch.context() as m:
+            m.setattr(tick_loops, "compiled", None)
+            ref = fn()
+        return got, ref
+    return run

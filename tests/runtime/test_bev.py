@@ -71,7 +71,7 @@ def test_boxes_class_state_and_mixing_with_lidar():
     assert bev2[2, 60, 10] == 2 and bev2[3, 60, 10] == 3
 
 
-def test_dropped_points_are_counted(tick_kernels):
+def test_dropped_points_are_counted(tick_form):
     pts = [[1.0, 1.0, 1.0], [np.nan, 1.0, 1.0], [1.0, np.inf, 1.0], [2.0, 2.0, 0.1], [2.0, 2.0, 0.25],
            [200.0, 0.0, 1.0], [0.0, -50.0, 1.0], [85.0, 0.0, 1.0]]
     bev, stats = one_frame(pts)
@@ -214,7 +214,7 @@ def _drive(seed: int, frames: int = 20, points: int = 4000, config=CFG):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_frame_cells_bit_identical_to_the_reference(seed, tick_kernels):
+def test_frame_cells_bit_identical_to_the_reference(seed, tick_form):
     for pts, det, _ in _drive(seed, frames=3):
         # float32 read in place, float64, a strided view, big-endian and integer sweeps (widened first)
         for lidar in (pts, pts.astype(np.float64), pts[:, :3], pts.astype(">f4"),
@@ -228,7 +228,7 @@ def test_frame_cells_bit_identical_to_the_reference(seed, tick_kernels):
 
 
 @pytest.mark.parametrize("seed,cell", [(0, 1.0), (1, 1.0), (2, 0.7)])
-def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed, cell, tick_kernels):
+def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed, cell, tick_form):
     # 1 m cells (the presets': the compiled loops skip the division by 1) and another size.
     cfg = CFG if cell == 1.0 else CFG.replace(bev_cell=cell, bev_x_range=(-42.35, 42.35), bev_y_range=(-7.35, 7.35))
     drive = _drive(seed)
@@ -246,7 +246,7 @@ def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed, cell, 
     assert np.count_nonzero(got[2]) > 0 and np.count_nonzero(got[4]) > 100  # codes and lidar both exercised
 
 
-def test_render_stack_edge_cells_bit_identical(tick_kernels):
+def test_render_stack_edge_cells_bit_identical(tick_form):
     """Cells on the grid's edges and outside it, weights of every size, a frame with no cell inside."""
     rng = np.random.default_rng(7)
     nx, ny = CFG.bev_size
@@ -269,7 +269,7 @@ def test_render_stack_edge_cells_bit_identical(tick_kernels):
 
 
 
-def test_render_stack_sparse_frames_and_large_lidar_counts_bit_identical(tick_kernels):
+def test_render_stack_sparse_frames_and_large_lidar_counts_bit_identical(tick_form):
     """Only a few frames kept (the compiled form zeroes the blocks around them itself, so a dirty
     out buffer must come back as zeros there), and lidar counts past the log1p table or not whole
     (they take np.log1p, not the table)."""
@@ -303,7 +303,7 @@ def test_log1p_table_is_numpys_log1p():
     for k in (0, 1, 2, 255, LOG1P_TABLE - 1):
         assert np.float32(np.log1p(np.float64(k))) == table[k]
 
-def test_stored_sample_bev_is_reproduced_bit_for_bit(tick_kernels):
+def test_stored_sample_bev_is_reproduced_bit_for_bit(tick_form):
     """A fixed drive through the runtime's InputBuilder gives the stored digest of the BEV and image."""
     import hashlib
 

@@ -184,8 +184,8 @@ def test_dockerfile_run_steps_in_a_fresh_venv(stages, tmp_path):
         run(line, src)
     assert sorted(p.name.split("-")[0] for p in wheels.iterdir()) == ["plop_runtime"]
     wheel = next(wheels.iterdir())
-    assert any(n.startswith("plop_runtime/_kernels") and n.endswith(".so") for n in zipfile.ZipFile(wheel).namelist()), \
-        "the runtime wheel lacks its compiled tick loops (plop_runtime/_kernels.c did not build)"
+    assert any(n.startswith("plop_runtime/_tick") and n.endswith(".so") for n in zipfile.ZipFile(wheel).namelist()), \
+        "the runtime wheel lacks its compiled tick loops (plop_runtime/_tick.c did not build)"
     for line in _steps(stages[1], "RUN"):
         run(line, tmp_path)
     assert not wheels.exists()  # the RUN line removes them, as in the image

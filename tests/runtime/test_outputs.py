@@ -124,7 +124,7 @@ def test_seg_classes():
     assert seg_classes(logits, out) is out
 
 
-def test_seg_classes_is_numpy_argmax_with_ties_nans_and_infinities(tick_kernels):
+def test_seg_classes_is_numpy_argmax_with_ties_nans_and_infinities(tick_form):
     rng = np.random.default_rng(3)
     logits = rng.integers(-2, 3, (7, 33, 45)).astype(np.float32)  # many ties: the first maximum wins
     logits[rng.integers(0, 7, 40), rng.integers(0, 33, 40), rng.integers(0, 45, 40)] = np.nan
@@ -168,11 +168,11 @@ def test_target_point_on_top_mode(decoder):
     np.testing.assert_allclose(pred.target_point(2.0), ego.means[0, 19], atol=1e-9)
 
 
-# The compiled output loops (plop_runtime/_kernels.c: check, decode) give the NumPy form's bits. ----
+# The compiled output loops (plop_runtime/_tick.c: check, decode) give the NumPy form's bits. ----
 
 @pytest.mark.parametrize("seed", range(4))
-def test_decode_bit_identical_in_both_forms(seed, tick_kernels, monkeypatch):
-    from plop_runtime import native
+def test_decode_bit_identical_in_both_forms(seed, tick_form, monkeypatch):
+    from plop_runtime import tick_loops
 
     rng = np.random.default_rng(seed)
     a, k, t, d = 11, 12, 40, 4
@@ -186,7 +186,7 @@ def test_decode_bit_identical_in_both_forms(seed, tick_kernels, monkeypatch):
     pi[3, 6] = 0.0
     origins = rng.uniform(-50, 50, (a, 2))
     got = dec.decode(coef, sigma, pi, origins)
-    monkeypatch.setattr(native, "kernels", None)
+    monkeypatch.setattr(tick_loops, "compiled", None)
     ref = dec.decode(coef, sigma, pi, origins)
     for g, r in zip(got, ref):
         assert g.shape == r.shape and g.dtype == r.dtype and g.tobytes() == np.ascontiguousarray(r).tobytes()
@@ -207,7 +207,7 @@ def _sum_orders(row):
 
 
 @pytest.mark.parametrize("k", [8, 12, 13, 20])  # under 8 modes NumPy sums left to right
-def test_output_check_decides_as_numpy_at_the_tolerance_edge(k, tick_kernels, monkeypatch):
+def test_output_check_decides_as_numpy_at_the_tolerance_edge(k, tick_form, monkeypatch):
     """pi rows whose NumPy sum and a plain left-to-right sum straddle 1 + tolerance: the compiled
     check must sum in NumPy's order to decide the same."""
     from plop_runtime import outputs
@@ -232,7 +232,7 @@ def test_output_check_decides_as_numpy_at_the_tolerance_edge(k, tick_kernels, mo
     assert straddled >= 3
 
 
-def test_output_check_fast_path_flags_what_numpy_flags(tick_kernels):
+def test_output_check_fast_path_flags_what_numpy_flags(tick_form):
     from plop_runtime.outputs import check_outputs
 
     rng = np.random.default_rng(3)
@@ -249,7 +249,7 @@ def test_output_check_fast_path_flags_what_numpy_flags(tick_kernels):
         assert bad.tolist() == [i == index[0] for i in range(4)] and message in problems[0]
 
 
-def test_decode_without_modes_and_check_without_coefficients_agree_in_both_forms(tick_kernels):
+def test_decode_without_modes_and_check_without_coefficients_agree_in_both_forms(tick_form):
     dec = OutputDecoder(T, DT, D)
     coef, sigma, pi = np.zeros((2, 0, 2, D), np.float32), np.zeros((2, 0, 2, T), np.float32), np.zeros((2, 0), np.float32)
     got = dec.decode(coef, sigma, pi, np.zeros((2, 2)))

@@ -126,7 +126,7 @@ def _reference_normalise(img, config, out=None):
 
 
 @pytest.mark.parametrize("mean, std", [(None, None), ((0.1, 0.9, 0.33), (0.01, 2.0, 0.7))])
-def test_normalise_tables_bit_identical_to_the_arithmetic(mean, std, tick_kernels):
+def test_normalise_tables_bit_identical_to_the_arithmetic(mean, std, tick_form):
     cfg = SMALL if mean is None else SMALL.replace(image_mean=mean, image_std=std)
     img = np.concatenate([np.arange(256, dtype=np.uint8).reshape(8, 32), RNG.integers(0, 256, (24, 32), dtype=np.uint8)])
     img = np.stack([img, img[::-1], img.T], axis=-1)  # (32, 32, 3): every value in every channel

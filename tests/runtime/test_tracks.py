@@ -67,7 +67,7 @@ def test_a_newly_seen_car_keeps_its_speed_in_the_window():
     assert gaps == cfg.nbr_past - 3
 
 
-# The compiled track window (plop_runtime/_kernels.c: lookup + tracks) is bit-identical to the NumPy form.
+# The compiled track window (plop_runtime/_tick.c: lookup + tracks) is bit-identical to the NumPy form.
 
 def _random_track_frames(rng, ticks, ids_pool):
     frames = []
@@ -84,8 +84,8 @@ def _random_track_frames(rng, ticks, ids_pool):
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("gap_fill", ["linear", "hold"])
-def test_track_windows_bit_identical_in_both_forms(seed, gap_fill, tick_kernels, monkeypatch):
-    from plop_runtime import native
+def test_track_windows_bit_identical_in_both_forms(seed, gap_fill, tick_form, monkeypatch):
+    from plop_runtime import tick_loops
     from plop_runtime.tracks import encode_ego_past
 
     rng = np.random.default_rng(seed)
@@ -101,7 +101,7 @@ def test_track_windows_bit_identical_in_both_forms(seed, gap_fill, tick_kernels,
     results = {}
     for form in ("compiled", "numpy"):
         if form == "numpy":
-            monkeypatch.setattr(native, "kernels", None)
+            monkeypatch.setattr(tick_loops, "compiled", None)
         for first in (0, current - 5, current):
             nbr, nbr_gaps = encode_nbr_past(frames, wanted, current, first, pose, cfg)
             ego, ego_gaps = encode_ego_past(ego_ticks, ego_poses, pose, current, first, cfg)
@@ -111,28 +111,28 @@ def test_track_windows_bit_identical_in_both_forms(seed, gap_fill, tick_kernels,
 
 
 def test_lookup_kernel_checks_its_frames():
-    from plop_runtime import native
+    from plop_runtime import tick_loops
 
-    if native.kernels is None:
-        pytest.skip("plop_runtime._kernels not built")
+    if tick_loops.compiled is None:
+        pytest.skip("plop_runtime._tick not built")
     xy, known = np.zeros((1, 4, 2)), np.zeros((1, 4), bool)
     ids = np.array([1], np.int64)
     with pytest.raises(ValueError, match="frame ids"):
-        native.kernels.lookup(ids, ((0, np.array([1], np.int32), np.zeros((1, 2))),), xy, known)
+        tick_loops.compiled.lookup(ids, ((0, np.array([1], np.int32), np.zeros((1, 2))),), xy, known)
     with pytest.raises(ValueError, match="slot 4 outside"):
-        native.kernels.lookup(ids, ((4, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
+        tick_loops.compiled.lookup(ids, ((4, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
     with pytest.raises(ValueError, match=r"\(M, 2\)"):
-        native.kernels.lookup(ids, ((0, np.array([1], np.int64), np.zeros((2, 2))),), xy, known)
-    native.kernels.lookup(ids, ((np.int64(2), np.array([0, 1, 5], np.int64), np.arange(6.0).reshape(3, 2)),), xy, known)
+        tick_loops.compiled.lookup(ids, ((0, np.array([1], np.int64), np.zeros((2, 2))),), xy, known)
+    tick_loops.compiled.lookup(ids, ((np.int64(2), np.array([0, 1, 5], np.int64), np.arange(6.0).reshape(3, 2)),), xy, known)
     assert known.tolist() == [[False, False, True, False]] and xy[0, 2].tolist() == [2.0, 3.0]
     with pytest.raises(TypeError):
-        native.kernels.lookup(ids, ((2.0, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
+        tick_loops.compiled.lookup(ids, ((2.0, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
 
 
-def test_track_windows_agree_on_odd_inputs_in_both_forms(tick_kernels, monkeypatch):
+def test_track_windows_agree_on_odd_inputs_in_both_forms(tick_form, monkeypatch):
     """NumPy integer ticks, a float32 pose (its cosine in float32, as world_to_ego takes it) and two
     frames of one tick (the later one's column wins): the compiled window does what the NumPy one does."""
-    from plop_runtime import native
+    from plop_runtime import tick_loops
     from plop_runtime.tracks import encode_ego_past
 
     cfg = PLOPConfig.preset("tiny")
@@ -145,7 +145,7 @@ def test_track_windows_agree_on_odd_inputs_in_both_forms(tick_kernels, monkeypat
     results = []
     for form in ("compiled", "numpy"):
         if form == "numpy":
-            monkeypatch.setattr(native, "kernels", None)
+            monkeypatch.setattr(tick_loops, "compiled", None)
         nbr, gaps = encode_nbr_past(frames, np.array([1, 2]), np.int64(20), np.int64(0), pose32, cfg)
         ego, ego_gaps = encode_ego_past(ego_ticks, ego_poses, pose32, np.int64(20), 0, cfg)
         results.append((nbr.tobytes(), gaps, ego.tobytes(), ego_gaps))

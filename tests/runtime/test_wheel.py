@@ -30,14 +30,14 @@ SCRIPT = textwrap.dedent("""
         has_torch = True
     import numpy as np
     import plop_runtime
-    from plop_runtime import Predictor, native
+    from plop_runtime import Predictor, tick_loops
     from plop_runtime.tools.replay import procedural_drive
 
     frames = procedural_drive(22, points=3000, vehicles=4, image_size=(90, 160))
     with Predictor.from_bundle(sys.argv[1]) as p:
         for f in frames:
             pred = p.step(f)
-    print(json.dumps({"has_torch": has_torch, "module": plop_runtime.__file__, "tick_kernels": native.TICK_KERNELS,
+    print(json.dumps({"has_torch": has_torch, "module": plop_runtime.__file__, "tick_kernels": tick_loops.FORM,
                       "target": pred.target_point().tolist(), "neighbours": len(pred.neighbours),
                       "finite": bool(np.isfinite(pred.ego.means).all()), "warm": "warmup" not in pred.health.degraded,
                       "heavy": sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'plop_deploy', 'plop_export', 'openvino'))}))
@@ -86,7 +86,7 @@ def test_runtime_wheel_alone_without_torch(tmp_path):
     assert result["has_torch"] is False and result["heavy"] == []
     assert str(venv) in result["module"]  # the installed wheel, not the repository's source
     assert result["finite"] and result["warm"] and result["neighbours"] == 4 and len(result["target"]) == 2
-    assert result["tick_kernels"] == "compiled"  # the wheel carries plop_runtime/_kernels.c built
+    assert result["tick_kernels"] == "compiled"  # the wheel carries plop_runtime/_tick.c built
 
     site = next((venv / "lib").glob("python*/site-packages"))
     sizes = {p.name: _size(p) for p in site.iterdir() if p.is_dir()}

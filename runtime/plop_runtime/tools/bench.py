@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import native
+from .. import tick_loops
 from ..errors import ConfigError, PlopError
 from .sysinfo import cpu_clock_ghz, cpu_info, library_versions, load_average, memory_total_gib
 
@@ -403,8 +403,8 @@ def run_bench(settings: BenchSettings, progress: bool = True) -> dict[str, Any]:
     return {"format": "plop-bench", "version": 2,
             "machine": {"cpu": cpu_info(), "memory_gib": memory_total_gib(), "clock_ghz": clock,
                         "clock_source": clock_source, "load_average_end": load_average(),
-                        # the tick's loops (plop_runtime/native.py lists them): compiled (_kernels.c) or NumPy
-                        "tick_kernels": native.TICK_KERNELS},
+                        # the tick's loops (plop_runtime/tick_loops.py lists them): compiled (_tick.c) or NumPy
+                        "tick_kernels": tick_loops.FORM},
             "versions": library_versions(), "settings": asdict(settings), "results": results,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 

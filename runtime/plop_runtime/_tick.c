@@ -114,7 +114,7 @@ static int typed(PyObject *obj, Py_buffer *b, const char *kinds, Py_ssize_t item
     if (*f == '=' || *f == '@' || (*f == '<' && little) || (*f == '>' && !little))
         f++;
     if ((itemsize && b->itemsize != itemsize) || strlen(f) != 1 || !strchr(kinds, *f)) {
-        PyErr_Format(PyExc_ValueError, "_kernels.%s: %s must be C-contiguous %zd-byte '%s' items, got format '%s'",
+        PyErr_Format(PyExc_ValueError, "_tick.%s: %s must be C-contiguous %zd-byte '%s' items, got format '%s'",
                      func, name, itemsize, kinds, b->format ? b->format : "B");
         PyBuffer_Release(b);
         return 0;
@@ -128,7 +128,7 @@ static inline double per_cell(double v, double cell, int unit) { return unit ? v
 
 static int need(const char *func, Py_buffer *b, Py_ssize_t items, Py_ssize_t itemsize, const char *name) {
     if (b->len != items * itemsize) {
-        PyErr_Format(PyExc_ValueError, "_kernels.%s: %s has %zd bytes, expected %zd", func, name, b->len,
+        PyErr_Format(PyExc_ValueError, "_tick.%s: %s has %zd bytes, expected %zd", func, name, b->len,
                      items * itemsize);
         return 0;
     }
@@ -151,7 +151,7 @@ static PyObject *render(PyObject *self, PyObject *args) {
     const Py_ssize_t size = nx * ny;
     const Py_ssize_t t_count = table.len / (Py_ssize_t)sizeof(float);
     if (size <= 0 || out.len % (Py_ssize_t)(5 * size * sizeof(float)) != 0) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.render: out is not 5 planes of whole nx * ny frames");
+        PyErr_SetString(PyExc_ValueError, "_tick.render: out is not 5 planes of whole nx * ny frames");
         goto done;
     }
     const Py_ssize_t frames = out.len / (Py_ssize_t)(5 * size * sizeof(float));
@@ -166,7 +166,7 @@ static PyObject *render(PyObject *self, PyObject *args) {
     for (Py_ssize_t p = 0; p < p_count; p++) {
         if (st[p] < 0 || st[p] > st[p + 1] || st[p + 1] > m || sl[p] < 0 || sl[p] >= frames ||
             (p > 0 && sl[p] <= sl[p - 1])) {
-            PyErr_SetString(PyExc_ValueError, "_kernels.render: frame starts or slots out of range (slots must increase)");
+            PyErr_SetString(PyExc_ValueError, "_tick.render: frame starts or slots out of range (slots must increase)");
             goto done;
         }
     }
@@ -277,7 +277,7 @@ static PyObject *cells(PyObject *self, PyObject *args) {
     const Py_ssize_t n_boxes = boxes.len / (Py_ssize_t)(5 * sizeof(double));
     const Py_ssize_t k_count = 5 * n_boxes;
     if (ncols < 3 || size <= 0 || points.len % (ncols * points.itemsize) != 0) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.cells: points must be (P, ncols >= 3), grid non-empty");
+        PyErr_SetString(PyExc_ValueError, "_tick.cells: points must be (P, ncols >= 3), grid non-empty");
         goto done;
     }
     const Py_ssize_t p_count = points.len / (ncols * points.itemsize);
@@ -412,14 +412,14 @@ static PyObject *lookup(PyObject *self, PyObject *args) {
     for (Py_ssize_t f = 0; f < PyTuple_GET_SIZE(frames); f++) {
         PyObject *item = PyTuple_GET_ITEM(frames, f);
         if (!PyTuple_Check(item) || PyTuple_GET_SIZE(item) != 3) {
-            PyErr_SetString(PyExc_ValueError, "_kernels.lookup: frames must be (slot, ids, world) tuples");
+            PyErr_SetString(PyExc_ValueError, "_tick.lookup: frames must be (slot, ids, world) tuples");
             goto done;
         }
         const Py_ssize_t slot = PyNumber_AsSsize_t(PyTuple_GET_ITEM(item, 0), PyExc_OverflowError);
         if (slot == -1 && PyErr_Occurred())
             goto done;
         if (slot < 0 || slot >= length) {
-            PyErr_Format(PyExc_ValueError, "_kernels.lookup: slot %zd outside the window 0 .. %zd", slot, length - 1);
+            PyErr_Format(PyExc_ValueError, "_tick.lookup: slot %zd outside the window 0 .. %zd", slot, length - 1);
             goto done;
         }
         Py_buffer fid, world;
@@ -431,7 +431,7 @@ static PyObject *lookup(PyObject *self, PyObject *args) {
         }
         const Py_ssize_t m = fid.len / (Py_ssize_t)sizeof(int64_t);
         if (world.len != m * (Py_ssize_t)(2 * sizeof(double))) {
-            PyErr_SetString(PyExc_ValueError, "_kernels.lookup: a frame's world must be (M, 2) for its M ids");
+            PyErr_SetString(PyExc_ValueError, "_tick.lookup: a frame's world must be (M, 2) for its M ids");
             PyBuffer_Release(&fid);
             PyBuffer_Release(&world);
             goto done;
@@ -477,7 +477,7 @@ static PyObject *tracks(PyObject *self, PyObject *args) {
     Py_ssize_t *prev = NULL, *next = NULL;
     const char *fn = "tracks";
     if (length <= 0 || known.len % length != 0) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.tracks: known must be (n, L) with L > 0");
+        PyErr_SetString(PyExc_ValueError, "_tick.tracks: known must be (n, L) with L > 0");
         goto done;
     }
     const Py_ssize_t n = known.len / length;
@@ -594,7 +594,7 @@ static PyObject *check(PyObject *self, PyObject *args) {
     double *row = NULL;
     if (k <= 0 || pi.len % (Py_ssize_t)(k * sizeof(float)) != 0 || coef.len % (Py_ssize_t)sizeof(float) != 0 ||
         sigma.len % (Py_ssize_t)sizeof(float) != 0) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.check: pi must be float32 (A, K) with K > 0");
+        PyErr_SetString(PyExc_ValueError, "_tick.check: pi must be float32 (A, K) with K > 0");
         goto done;
     }
     row = PyMem_Malloc((size_t)k * sizeof(double));
@@ -638,7 +638,7 @@ static PyObject *decode(PyObject *self, PyObject *args) {
     Py_ssize_t *order = NULL;
     const char *fn = "decode";
     if (agents < 0 || k <= 0 || d <= 0 || t <= 0) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.decode: sizes must be A >= 0 and K, D, T > 0");
+        PyErr_SetString(PyExc_ValueError, "_tick.decode: sizes must be A >= 0 and K, D, T > 0");
         goto done;
     }
     if (!need(fn, &coef, agents * k * 2 * d, sizeof(float), "coef") ||
@@ -771,7 +771,7 @@ static PyObject *argmax(PyObject *self, PyObject *args) {
     PyObject *result = NULL;
     const Py_ssize_t pixels = out.len;
     if (classes < 1 || classes > 256 || logits.len != classes * pixels * (Py_ssize_t)sizeof(float)) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.argmax: expected out uint8 (H * W), logits float32 (C <= 256, H, W)");
+        PyErr_SetString(PyExc_ValueError, "_tick.argmax: expected out uint8 (H * W), logits float32 (C <= 256, H, W)");
         goto done;
     }
     const float *x = logits.buf;
@@ -810,7 +810,7 @@ static PyObject *normalise(PyObject *self, PyObject *args) {
     const Py_ssize_t pixels = image.len / 3;
     if (image.len % 3 != 0 || out.len != pixels * (Py_ssize_t)(3 * sizeof(float)) ||
         tables.len != (Py_ssize_t)(3 * 256 * sizeof(float))) {
-        PyErr_SetString(PyExc_ValueError, "_kernels.normalise: expected out float32 (3, H, W), image uint8 (H, W, 3), "
+        PyErr_SetString(PyExc_ValueError, "_tick.normalise: expected out float32 (3, H, W), image uint8 (H, W, 3), "
                                           "tables float32 (3, 256)");
         goto done;
     }
@@ -845,8 +845,8 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL},
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_kernels",
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_tick",
                                     "Compiled tick loops for plop_runtime (each bit-identical to its NumPy form).",
                                     -1, methods};
 
-PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__tick(void) { return PyModule_Create(&module); }
