@@ -195,7 +195,8 @@ def _cells_compiled(pts: np.ndarray, boxes: np.ndarray, cls: np.ndarray, state: 
     codes = np.empty((nx * ny, 2), np.int8)
     counts = np.zeros(3, np.int64)
     m = tick_loops.compiled.cells(pts, pts.shape[1], boxes, np.cos(boxes[:, 2]), np.sin(boxes[:, 2]), cls, state,
-                             float(config.lidar_ground_z), x0, y0, float(config.bev_cell), nx, ny, rows, codes, counts)
+                                  float(config.lidar_ground_z), x0, y0, float(config.bev_cell), nx, ny, rows, codes,
+                                  counts)
     stats.non_finite, stats.ground, stats.out_of_range = (int(v) for v in counts)
     if m == 0:
         return FrameCells.empty(), stats
@@ -302,7 +303,7 @@ def _render_compiled(parts, c, s, tx, ty, config: PLOPConfig, out: np.ndarray) -
     occ = np.empty(len(rows), np.int64)  # (M,) at most one bin per cell
     lid = np.empty(len(rows), np.float64)
     rest = tick_loops.compiled.render(out, rows, starts, slots, c, s, tx, ty, nx, ny, config.bev_x_range[0],
-                                 config.bev_y_range[0], config.bev_cell, _log1p_table(), occ, lid)
+                                      config.bev_y_range[0], config.bev_cell, _log1p_table(), occ, lid)
     if rest:  # lidar counts beyond the table (thousands of points in one bin)
         out.reshape(5, -1)[4, occ[:rest]] = np.log1p(lid[:rest])
     return out

@@ -219,7 +219,7 @@ def _fill_compiled(xy: np.ndarray, known: np.ndarray, current_tick: int, first_t
     out = np.empty(xy.shape)
     first_slot = int(first_tick - (current_tick - length + 1))  # steps before it are warm-up
     gaps = tick_loops.compiled.tracks(xy, known, length, config.gap_fill == "linear", first_slot, float(c), float(s),
-                                 float(pose[0]), float(pose[1]), out)
+                                      float(pose[0]), float(pose[1]), out)
     return out, gaps
 
 

@@ -57,3 +57,13 @@ def compiled_and_numpy(monkeypatch):
             ref = fn()
         return got, ref
     return run
+
+
+@pytest.fixture
+def compiled_tick():
+    """The compiled tick extension itself (plop_runtime._tick), for a test of its own argument checks;
+    skipped (or failed: :func:`_require_compiled`) without a built extension."""
+    from plop_runtime import tick_loops
+
+    _require_compiled()
+    return tick_loops.compiled

@@ -171,9 +171,7 @@ def test_target_point_on_top_mode(decoder):
 # The compiled output loops (plop_runtime/_tick.c: check, decode) give the NumPy form's bits. ----
 
 @pytest.mark.parametrize("seed", range(4))
-def test_decode_bit_identical_in_both_forms(seed, tick_form, monkeypatch):
-    from plop_runtime import tick_loops
-
+def test_decode_bit_identical_to_the_numpy_form(seed, compiled_and_numpy):
     rng = np.random.default_rng(seed)
     a, k, t, d = 11, 12, 40, 4
     dec = OutputDecoder(t, DT, d)
@@ -185,9 +183,7 @@ def test_decode_bit_identical_in_both_forms(seed, tick_form, monkeypatch):
     pi[3, 3] = -0.0
     pi[3, 6] = 0.0
     origins = rng.uniform(-50, 50, (a, 2))
-    got = dec.decode(coef, sigma, pi, origins)
-    monkeypatch.setattr(tick_loops, "compiled", None)
-    ref = dec.decode(coef, sigma, pi, origins)
+    got, ref = compiled_and_numpy(lambda: dec.decode(coef, sigma, pi, origins))
     for g, r in zip(got, ref):
         assert g.shape == r.shape and g.dtype == r.dtype and g.tobytes() == np.ascontiguousarray(r).tobytes()
     np.testing.assert_array_equal(got[0][1, :3], coef[1, [2, 5, 7]])

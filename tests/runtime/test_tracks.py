@@ -84,8 +84,7 @@ def _random_track_frames(rng, ticks, ids_pool):
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("gap_fill", ["linear", "hold"])
-def test_track_windows_bit_identical_in_both_forms(seed, gap_fill, tick_form, monkeypatch):
-    from plop_runtime import tick_loops
+def test_track_windows_bit_identical_to_the_numpy_form(seed, gap_fill, compiled_and_numpy):
     from plop_runtime.tracks import encode_ego_past
 
     rng = np.random.default_rng(seed)
@@ -98,41 +97,37 @@ def test_track_windows_bit_identical_in_both_forms(seed, gap_fill, tick_form, mo
     pose = np.array([rng.uniform(-1e3, 1e3), rng.uniform(-1e3, 1e3), rng.uniform(-np.pi, np.pi)])
     ego_ticks = np.array(sorted(rng.choice(np.arange(current - cfg.ego_past - 2, current + 1), 9, replace=False)))
     ego_poses = rng.uniform(-500, 500, (len(ego_ticks), 3))
-    results = {}
-    for form in ("compiled", "numpy"):
-        if form == "numpy":
-            monkeypatch.setattr(tick_loops, "compiled", None)
+
+    def windows():
+        results = []
         for first in (0, current - 5, current):
             nbr, nbr_gaps = encode_nbr_past(frames, wanted, current, first, pose, cfg)
             ego, ego_gaps = encode_ego_past(ego_ticks, ego_poses, pose, current, first, cfg)
-            results[form, first] = (nbr.tobytes(), nbr.shape, nbr_gaps, ego.tobytes(), ego.shape, ego_gaps)
-    for first in (0, current - 5, current):
-        assert results["compiled", first] == results["numpy", first]
+            results.append((nbr.tobytes(), nbr.shape, nbr_gaps, ego.tobytes(), ego.shape, ego_gaps))
+        return results
+
+    got, ref = compiled_and_numpy(windows)
+    assert got == ref
 
 
-def test_lookup_kernel_checks_its_frames():
-    from plop_runtime import tick_loops
-
-    if tick_loops.compiled is None:
-        pytest.skip("plop_runtime._tick not built")
+def test_lookup_kernel_checks_its_frames(compiled_tick):
     xy, known = np.zeros((1, 4, 2)), np.zeros((1, 4), bool)
     ids = np.array([1], np.int64)
     with pytest.raises(ValueError, match="frame ids"):
-        tick_loops.compiled.lookup(ids, ((0, np.array([1], np.int32), np.zeros((1, 2))),), xy, known)
+        compiled_tick.lookup(ids, ((0, np.array([1], np.int32), np.zeros((1, 2))),), xy, known)
     with pytest.raises(ValueError, match="slot 4 outside"):
-        tick_loops.compiled.lookup(ids, ((4, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
+        compiled_tick.lookup(ids, ((4, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
     with pytest.raises(ValueError, match=r"\(M, 2\)"):
-        tick_loops.compiled.lookup(ids, ((0, np.array([1], np.int64), np.zeros((2, 2))),), xy, known)
-    tick_loops.compiled.lookup(ids, ((np.int64(2), np.array([0, 1, 5], np.int64), np.arange(6.0).reshape(3, 2)),), xy, known)
+        compiled_tick.lookup(ids, ((0, np.array([1], np.int64), np.zeros((2, 2))),), xy, known)
+    compiled_tick.lookup(ids, ((np.int64(2), np.array([0, 1, 5], np.int64), np.arange(6.0).reshape(3, 2)),), xy, known)
     assert known.tolist() == [[False, False, True, False]] and xy[0, 2].tolist() == [2.0, 3.0]
     with pytest.raises(TypeError):
-        tick_loops.compiled.lookup(ids, ((2.0, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
+        compiled_tick.lookup(ids, ((2.0, np.array([1], np.int64), np.zeros((1, 2))),), xy, known)
 
 
-def test_track_windows_agree_on_odd_inputs_in_both_forms(tick_form, monkeypatch):
+def test_track_windows_agree_with_the_numpy_form_on_odd_inputs(compiled_and_numpy):
     """NumPy integer ticks, a float32 pose (its cosine in float32, as world_to_ego takes it) and two
     frames of one tick (the later one's column wins): the compiled window does what the NumPy one does."""
-    from plop_runtime import tick_loops
     from plop_runtime.tracks import encode_ego_past
 
     cfg = PLOPConfig.preset("tiny")
@@ -142,11 +137,11 @@ def test_track_windows_agree_on_odd_inputs_in_both_forms(tick_form, monkeypatch)
               TrackFrame.from_detections(det([2]), np.zeros(3), 19), TrackFrame.from_detections(det([1, 2]), np.zeros(3), 20)]
     pose32 = np.array([0.5, -0.25, 0.3], np.float32)
     ego_ticks, ego_poses = np.array([17, 19, 20]), np.array([[0.0, 0.0, 0.1], [1.0, 0.2, 0.2], [2.0, 0.3, 0.3]])
-    results = []
-    for form in ("compiled", "numpy"):
-        if form == "numpy":
-            monkeypatch.setattr(tick_loops, "compiled", None)
+
+    def windows():
         nbr, gaps = encode_nbr_past(frames, np.array([1, 2]), np.int64(20), np.int64(0), pose32, cfg)
         ego, ego_gaps = encode_ego_past(ego_ticks, ego_poses, pose32, np.int64(20), 0, cfg)
-        results.append((nbr.tobytes(), gaps, ego.tobytes(), ego_gaps))
-    assert results[0] == results[1]
+        return nbr.tobytes(), gaps, ego.tobytes(), ego_gaps
+
+    got, ref = compiled_and_numpy(windows)
+    assert got == ref
