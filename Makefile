@@ -28,7 +28,11 @@ $(BIN)/python:
 	  $(BIN)/pip install $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX)) "$(TORCH_REQ)"; \
 	fi
 
-$(VENV)/.installed: $(BIN)/python pyproject.toml runtime/pyproject.toml
+# The editable install builds the tick's compiled loops into runtime/plop_runtime/ once, so a changed C
+# source or build script must reinstall too (else the tests run the previous binary). The old binary
+# goes first: the extension is optional, and a build that fails must leave none rather than a stale one.
+$(VENV)/.installed: $(BIN)/python pyproject.toml runtime/pyproject.toml runtime/setup.py runtime/plop_runtime/_tick.c
+	rm -f runtime/plop_runtime/_tick.*.so
 	$(BIN)/pip install -e ./runtime -e '.[dev]'
 	touch $@
 
