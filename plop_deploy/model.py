@@ -290,7 +290,7 @@ class PLOP(nn.Module):
     output_names = OUTPUT_NAMES
     # The submodules that read the camera image, directly or through its code (image encoder -> image
     # code -> ego heads; encoder -> segmentation decoder). The BEV encoder, the track encoders and the
-    # neighbour head never see it: channel pruning (plop_deploy.channel_prune) narrows only this path.
+    # neighbour head never see it: channel pruning (plop_deploy.compress.channels) narrows only this path.
     image_path = ("image_encoder", "image_code", "ego_heads", "seg_decoder")
 
     def __init__(self, config: PLOPConfig) -> None:

@@ -8,9 +8,9 @@ import math
 import pytest
 import torch
 
-from plop_deploy.channel_prune import (PruneChannelsError, _tensors, channel_groups, importance, narrower_config,
-                                       prune_channels)
-from plop_deploy.distill import distill_loss
+from plop_deploy.compress.channels import (PruneChannelsError, _tensors, channel_groups, importance,
+                                           narrower_config, prune_channels)
+from plop_deploy.compress.distill import distill_loss
 from plop_deploy.model import BACKBONES, PLOP
 from plop_runtime.config import PLOPConfig
 

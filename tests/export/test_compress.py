@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from plop_deploy.checkpoint import load_checkpoint, save_checkpoint
-from plop_deploy.compress_cli import main as compress_main
+from plop_deploy.compress.cli import main as compress_main
 from plop_deploy.model import PLOP
 from plop_export.pipeline import export_bundle
 from plop_runtime.bundle import load_bundle

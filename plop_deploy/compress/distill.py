@@ -32,9 +32,9 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler
 from plop_runtime import poly
 from plop_runtime.config import PLOPConfig
 
-from .data.dataset import collate, model_inputs
-from .loss import LossConfig, plop_loss
-from .model import PLOP
+from ..data.dataset import collate, model_inputs
+from ..loss import LossConfig, plop_loss
+from ..model import PLOP
 
 
 def _means(coef: torch.Tensor, config: PLOPConfig) -> torch.Tensor:
@@ -90,8 +90,8 @@ class FineTuneConfig:
     freeze_unpruned: bool = True
 
     def __post_init__(self) -> None:
-        from .channel_prune import PruneChannelsError
-        from .train import PRECISIONS
+        from .channels import PruneChannelsError
+        from ..train import PRECISIONS
 
         if self.steps < 0 or self.batch_size < 1 or not self.lr > 0 or self.distill_weight < 0:
             raise PruneChannelsError(f"fine-tuning needs steps >= 0, batch_size >= 1, lr > 0 and distill_weight "
@@ -105,7 +105,7 @@ class FineTuneConfig:
 
 def pruned_modules(source: PLOP, pruned: PLOP) -> list[str]:
     """The top-level submodules of ``pruned`` that pruning can have changed: :attr:`PLOP.image_path`
-    when every submodule whose parameters changed shape lies on it (what plop_deploy.channel_prune
+    when every submodule whose parameters changed shape lies on it (what plop_deploy.compress.channels
     cuts), else every submodule."""
     before = dict(source.named_parameters())
     changed = {name.split(".")[0] for name, p in pruned.named_parameters() if before[name].shape != p.shape}
@@ -122,7 +122,7 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
     tenth of the steps, the frozen submodules and the time."""
     from tqdm import tqdm
 
-    from .train import GRAD_CLIP_NORM, clip_gradients, encoder_dtype, resolve_precision, scheduled_lr
+    from ..train import GRAD_CLIP_NORM, clip_gradients, encoder_dtype, resolve_precision, scheduled_lr
 
     torch.manual_seed(ft.seed)
     config = student.config

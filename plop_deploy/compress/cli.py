@@ -18,8 +18,8 @@ from plop_runtime.errors import PlopError
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..train import PRECISIONS
     from .distill import FineTuneConfig
-    from .train import PRECISIONS
 
     d = FineTuneConfig()
     p = argparse.ArgumentParser(prog="plop-compress", description="Structured channel pruning of a PLOP checkpoint "
@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
-    from .compress import compress
+    from .pipeline import compress
     from .distill import FineTuneConfig
 
     try:

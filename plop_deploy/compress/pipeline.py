@@ -1,8 +1,8 @@
 """Compress a trained checkpoint: structured channel pruning, then bounded fine-tuning (with distillation
 from the unpruned model by default), written as an ordinary checkpoint that ``plop-export`` takes.
 
-The new checkpoint's config is the narrower :class:`PLOPConfig` (plop_deploy.channel_prune), and its
-``meta["metrics"]["compress"]`` records the source checkpoint, the pruning report (parameters and
+The new checkpoint's config is the narrower :class:`PLOPConfig` (plop_deploy.compress.channels), and
+its ``meta["metrics"]["compress"]`` records the source checkpoint, the pruning report (parameters and
 multiply-adds before and after, the criterion), the fine-tuning run and the validation accuracy of
 the teacher, of the pruned model before fine-tuning and of the result. ``plop-export`` copies that
 record into the bundle manifest (``source_checkpoint.compress``).
@@ -22,17 +22,17 @@ from typing import Any
 
 from plop_runtime.errors import CheckpointError, DataError
 
-from .channel_prune import prune_channels
-from .checkpoint import load_checkpoint, save_checkpoint
+from ..checkpoint import load_checkpoint, save_checkpoint
+from ..model import PLOP
+from .channels import prune_channels
 from .distill import FineTuneConfig, fine_tune, pruned_modules
-from .model import PLOP
 
 log = logging.getLogger("plop_deploy.compress")
 
 
 def _accuracy(model: PLOP, dataset, batch_size: int, progress: bool) -> dict[str, float]:
     """Ego and neighbour minADE_K and confADE on ``dataset`` beside the constant-velocity ADE."""
-    from .evaluate import score_dataset
+    from ..evaluate import score_dataset
 
     evaluator, _ = score_dataset(model, dataset, model.config, batch_size=batch_size, progress=progress, desc="val")
     s = evaluator.summary()
@@ -55,7 +55,7 @@ def compress(checkpoint: str | Path, out: str | Path, *, data: str | Path, ratio
     """
     from torch.utils.data import Subset
 
-    from .evaluate import open_split
+    from ..evaluate import open_split
 
     path = Path(checkpoint)
     if not path.is_file():
@@ -86,8 +86,8 @@ def compress(checkpoint: str | Path, out: str | Path, *, data: str | Path, ratio
     run = fine_tune(student, train_set, ft, teacher=teacher if distill else None, progress=progress,
                     trainable=trainable)
     if refit_weights and run["steps"] and len(refit_set):
-        from .calibrate import refit_mode_weights
-        from .loss import LossConfig
+        from ..calibrate import refit_mode_weights
+        from ..loss import LossConfig
 
         refit_mode_weights(student, refit_set, student.config, temperature=LossConfig().mode_temperature,
                            progress=progress, frozen=[getattr(student, name) for name in run["frozen"]])

@@ -29,7 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import PlopError
 
-from .model import PLOP, BasicBlock, ConvBN, InvertedResidual
+from ..model import PLOP, BasicBlock, ConvBN, InvertedResidual
 
 
 class PruneChannelsError(PlopError):
