@@ -28,7 +28,7 @@ from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import DataError
 
 from .data.dataset import collate, model_inputs
-from .loss import mode_ade, mode_target
+from .loss import agent_future_masks, has_future, mode_ade, mode_target
 from .model import PLOP
 
 REFIT_STEPS = 300
@@ -64,16 +64,15 @@ def _collect(model: PLOP, dataset: Dataset, config: PLOPConfig, batch_size: int,
         loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
         for batch in tqdm(loader, desc="refit weights: features", disable=not progress, leave=False):
             out = model(**model_inputs(batch))
-            ego_mask = batch["ego_future_mask"].float()  # (B, T)
+            ego_mask, nbr_mask = agent_future_masks(batch, torch.float32)  # (B, T), (B, N, T)
             ego_ade = mode_ade(out["ego_coef"], batch["ego_future"], ego_mask, config.dt)  # (B, K)
-            ego_ok = (ego_mask > 0.5).any(-1)  # (B,)
+            ego_ok = has_future(ego_mask)  # (B,)
             for c in range(config.num_commands):
                 sel = ego_ok & (batch["command"] == c)
                 if sel.any():
                     data[c][0].append(captured[c][sel])
                     data[c][1].append(mode_target(ego_ade[sel], temperature))
-            nbr_mask = batch["nbr_future_mask"].float() * (batch["nbr_mask"] > 0.5)[..., None]  # (B, N, T)
-            nbr_ok = (nbr_mask > 0.5).any(-1)  # (B, N)
+            nbr_ok = has_future(nbr_mask)  # (B, N)
             if nbr_ok.any():
                 nbr_ade = mode_ade(out["nbr_coef"], batch["nbr_future"], nbr_mask, config.dt)  # (B, N, K)
                 data[nbr_index][0].append(captured[nbr_index][nbr_ok])

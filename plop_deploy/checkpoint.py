@@ -130,7 +130,9 @@ def _read(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {path} not found; pass the .pt file plop-train wrote")
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # torch warns about pickle protocols of foreign files
+            # torch's weights-only unpickler warns on a pickle protocol other than its own (2): a foreign
+            # file, which the checks below refuse with a clearer message. Any other warning is the caller's.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
             data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if "GLOBAL" in str(exc) or _needs_code(path):

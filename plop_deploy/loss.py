@@ -116,7 +116,7 @@ def gaussian_log_density(value: torch.Tensor, mean: torch.Tensor, sigma: torch.T
     return -0.5 * z * z - torch.log(sigma) - _HALF_LOG_2PI
 
 
-def _mode_means(coef: torch.Tensor, horizon: int, dt: float) -> torch.Tensor:
+def mode_means(coef: torch.Tensor, horizon: int, dt: float) -> torch.Tensor:
     """coef (..., K, 2, D) -> means (..., K, 2, T) at t = dt .. horizon dt."""
     basis = torch.from_numpy(poly.basis(poly.time_grid(horizon, dt), coef.shape[-1]))  # (T, D), the runtime's
     return torch.einsum("...d,td->...t", coef, basis.to(dtype=coef.dtype, device=coef.device))  # (..., K, 2, T)
@@ -125,7 +125,7 @@ def _mode_means(coef: torch.Tensor, horizon: int, dt: float) -> torch.Tensor:
 def _step_log_density(coef: torch.Tensor, sigma: torch.Tensor, future: torch.Tensor, valid: torch.Tensor,
                       dt: float) -> torch.Tensor:
     """log N of the truth under every mode, per axis and step: (..., K, 2, T); missing steps hold 0."""
-    mean = _mode_means(coef, sigma.shape[-1], dt)  # (..., K, 2, T)
+    mean = mode_means(coef, sigma.shape[-1], dt)  # (..., K, 2, T)
     target = torch.where(valid[..., None], future, torch.zeros_like(future))  # (..., T, 2)
     target = target.transpose(-1, -2)[..., None, :, :]  # (..., 1, 2, T)
     return gaussian_log_density(target, mean, sigma)  # (..., K, 2, T)
@@ -171,7 +171,7 @@ def mode_ade(coef: torch.Tensor, future: torch.Tensor, mask: torch.Tensor, dt: f
     """ADE (..., K) of every mode over the valid steps, metres (no gradient; 0 without a valid step)."""
     with torch.no_grad():
         valid = mask > 0.5  # (..., T)
-        mean = _mode_means(coef, mask.shape[-1], dt).transpose(-1, -2)  # (..., K, T, 2)
+        mean = mode_means(coef, mask.shape[-1], dt).transpose(-1, -2)  # (..., K, T, 2)
         target = torch.where(valid[..., None], future, torch.zeros_like(future))[..., None, :, :]  # (..., 1, T, 2)
         dist = torch.linalg.vector_norm(mean - target, dim=-1)  # (..., K, T)
         count = valid.sum(-1, keepdim=True).clamp_min(1).to(dist.dtype)  # (..., 1)
@@ -231,6 +231,24 @@ def mixture_nll(coef: torch.Tensor, sigma: torch.Tensor, pi: torch.Tensor, futur
     return OBJECTIVES[objective](coef, sigma, torch.log(pi), future, mask, dt=dt, alpha_y=alpha_y)
 
 
+def present_neighbours(nbr_mask: torch.Tensor) -> torch.Tensor:
+    """(B, N) bool: the neighbour rows that hold a vehicle (``nbr_mask`` 1; padding rows hold 0)."""
+    return nbr_mask > 0.5
+
+
+def agent_future_masks(batch: dict[str, torch.Tensor], dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """The future-step masks of the agents a batch is scored on, in ``dtype``: the ego's (B, T) and the
+    neighbours' (B, N, T), zero on every step of an absent neighbour (:func:`present_neighbours`)."""
+    ego = batch["ego_future_mask"].to(dtype)  # (B, T)
+    nbr = batch["nbr_future_mask"].to(dtype) * present_neighbours(batch["nbr_mask"])[..., None].to(dtype)  # (B, N, T)
+    return ego, nbr
+
+
+def has_future(mask: torch.Tensor) -> torch.Tensor:
+    """(...) bool: the agents with at least one valid step in their future-step mask (..., T)."""
+    return (mask > 0.5).any(-1)
+
+
 def _masked_mean(values: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     # Multiplying (not indexing) keeps every agent in the graph; the clamp makes "no agent" give 0.
     return (values * weight).sum() / weight.sum().clamp_min(1.0)
@@ -265,21 +283,19 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
     lc = LossConfig() if loss_config is None else loss_config
     nll = OBJECTIVES[lc.objective]
     dtype = outputs["ego_sigma"].dtype
-    ego_mask = batch["ego_future_mask"].to(dtype)  # (B, T)
+    ego_mask, nbr_mask = agent_future_masks(batch, dtype)  # (B, T), (B, N, T)
     ego_log_pi = log_weights(outputs, "ego")  # (B, K)
     detach = lc.pi_from == "best_mode"
     ego = nll(outputs["ego_coef"], outputs["ego_sigma"], ego_log_pi.detach() if detach else ego_log_pi,
               batch["ego_future"], ego_mask,
               dt=config.dt, alpha_y=config.alpha_y)  # (B,)
-    ego_valid = (ego_mask > 0.5).any(-1).to(dtype)  # (B,)
+    ego_valid = has_future(ego_mask).to(dtype)  # (B,)
 
-    present = (batch["nbr_mask"] > 0.5)[..., None]  # (B, N, 1)
-    nbr_mask = batch["nbr_future_mask"].to(dtype) * present.to(dtype)  # (B, N, T)
     nbr_log_pi = log_weights(outputs, "nbr")  # (B, N, K)
     nbr = nll(outputs["nbr_coef"], outputs["nbr_sigma"], nbr_log_pi.detach() if detach else nbr_log_pi,
               batch["nbr_future"], nbr_mask,
               dt=config.dt, alpha_y=config.alpha_y)  # (B, N)
-    nbr_valid = (nbr_mask > 0.5).any(-1).to(dtype)  # (B, N)
+    nbr_valid = has_future(nbr_mask).to(dtype)  # (B, N)
 
     parts = {"ego_nll": _masked_mean(ego, ego_valid), "nbr_nll": _masked_mean(nbr, nbr_valid)}
     total = parts["ego_nll"] + parts["nbr_nll"]

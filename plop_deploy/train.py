@@ -25,7 +25,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import torch
 import torch.distributed as dist
@@ -231,20 +231,33 @@ def scale_departures(model: PLOP, gain: float) -> None:
         head.out.bias[rows] *= gain
 
 
+# train_step's extra term: (model outputs, model inputs) -> (scalar added to the objective, scalars reported).
+ExtraLoss = Callable[[dict[str, torch.Tensor], dict[str, torch.Tensor]], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
 def train_step(net: torch.nn.Module, optimizer: torch.optim.Optimizer, batch: dict[str, torch.Tensor],
                config: PLOPConfig, loss_config: LossConfig | None = None,
-               activity: ActivityMeter | None = None) -> dict[str, float]:
+               activity: ActivityMeter | None = None, extra_loss: ExtraLoss | None = None) -> dict[str, float]:
     """One optimizer step on ``batch`` (tensors already on the model's device); returns the losses.
 
     ``activity``: also record each fusion input's spread across the batch and the gradient norm that
     reached each encoder before clipping (:mod:`plop_deploy.activity`).
+    ``extra_loss(outputs, inputs) -> (term, parts)``: a scalar ``term`` added to the loss's ``total``
+    (the sum, ``objective``, is what the step minimises) and the scalars ``parts`` reported beside the
+    losses (plop_deploy.compress.distill's distillation term).
     """
     model = net.module if isinstance(net, DistributedDataParallel) else net
+    inputs = model_inputs(batch)
     with branch_codes(model) as codes:
-        outputs = net(**model_inputs(batch))
+        outputs = net(**inputs)
     losses = plop_loss(outputs, batch, config, loss_config)
+    objective = losses["total"]
+    if extra_loss is not None:
+        term, parts = extra_loss(outputs, inputs)
+        objective = objective + term
+        losses.update(parts, objective=objective)
     optimizer.zero_grad(set_to_none=True)
-    losses["total"].backward()
+    objective.backward()
     if activity is not None:
         activity.add(code_spreads(codes, batch.get("nbr_mask")), "spread")
         activity.add(encoder_grad_norms(model), "grad")

@@ -29,18 +29,11 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, Dataset, RandomSampler
 
-from plop_runtime import poly
 from plop_runtime.config import PLOPConfig
 
-from ..data.dataset import collate, model_inputs
-from ..loss import LossConfig, plop_loss
+from ..data.dataset import collate
+from ..loss import LossConfig, mode_means, present_neighbours
 from ..model import PLOP
-
-
-def _means(coef: torch.Tensor, config: PLOPConfig) -> torch.Tensor:
-    """coef (..., K, 2, D) -> means (..., K, 2, T) at t = dt .. T dt (the runtime's basis)."""
-    basis = torch.from_numpy(poly.basis(poly.time_grid(config.horizon, config.dt), coef.shape[-1]))  # (T, D)
-    return torch.einsum("...d,td->...t", coef, basis.to(coef.dtype))
 
 
 def distill_loss(student: dict[str, torch.Tensor], teacher: dict[str, torch.Tensor], nbr_mask: torch.Tensor,
@@ -54,11 +47,11 @@ def distill_loss(student: dict[str, torch.Tensor], teacher: dict[str, torch.Tens
     """
     eps = 1e-12
     weights = {"ego": torch.ones(student["ego_pi"].shape[0], dtype=student["ego_pi"].dtype),
-               "nbr": (nbr_mask > 0.5).to(student["nbr_pi"].dtype)}  # (B,), (B, N)
+               "nbr": present_neighbours(nbr_mask).to(student["nbr_pi"].dtype)}  # (B,), (B, N)
     parts: dict[str, torch.Tensor] = {}
     for who, w in weights.items():
-        t_mu = _means(teacher[f"{who}_coef"].detach(), config)  # (..., K, 2, T)
-        s_mu = _means(student[f"{who}_coef"], config)
+        t_mu = mode_means(teacher[f"{who}_coef"].detach(), config.horizon, config.dt)  # (..., K, 2, T)
+        s_mu = mode_means(student[f"{who}_coef"], config.horizon, config.dt)
         t_sigma, s_sigma = teacher[f"{who}_sigma"].detach(), student[f"{who}_sigma"]  # (..., K, 2, T)
         log_ratio = torch.log(s_sigma) - torch.log(t_sigma)
         gauss = log_ratio + (t_sigma ** 2 + (t_mu - s_mu) ** 2) / (2 * s_sigma ** 2) - 0.5  # (..., K, 2, T)
@@ -122,7 +115,7 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
     tenth of the steps, the frozen submodules and the time."""
     from tqdm import tqdm
 
-    from ..train import GRAD_CLIP_NORM, clip_gradients, encoder_dtype, resolve_precision, scheduled_lr
+    from ..train import encoder_dtype, resolve_precision, scheduled_lr, train_step
 
     torch.manual_seed(ft.seed)
     config = student.config
@@ -146,6 +139,13 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
                             generator=torch.Generator().manual_seed(ft.seed))
     loader = DataLoader(train_set, batch_size=ft.batch_size, sampler=sampler, collate_fn=collate)
     history: list[dict[str, float]] = []
+
+    def distill_term(outputs: dict[str, torch.Tensor], inputs: dict[str, torch.Tensor]):
+        with torch.no_grad():
+            target = teacher(**inputs)
+        parts = distill_loss(outputs, target, inputs["nbr_mask"], config)
+        return ft.distill_weight * parts["distill"], parts
+
     start = time.perf_counter()
     for step, batch in enumerate(tqdm(loader, total=ft.steps, desc="fine-tune", disable=not progress)):
         if step >= ft.steps:
@@ -153,21 +153,9 @@ def fine_tune(student: PLOP, train_set: Dataset, ft: FineTuneConfig, *, teacher:
         batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
         for group in optimizer.param_groups:
             group["lr"] = scheduled_lr(ft.lr, step, ft.steps)
-        inputs = model_inputs(batch)
-        outputs = student(**inputs)
-        losses = plop_loss(outputs, batch, config, loss_config)
-        total = losses["total"]
-        if use_teacher:
-            with torch.no_grad():
-                target = teacher(**inputs)
-            parts = distill_loss(outputs, target, batch["nbr_mask"], config)
-            losses.update(parts)
-            total = total + ft.distill_weight * parts["distill"]
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        clip_gradients(student, GRAD_CLIP_NORM)
-        optimizer.step()
-        history.append({k: float(v.detach()) for k, v in losses.items()} | {"objective": float(total.detach())})
+        losses = train_step(student, optimizer, batch, config, loss_config,
+                            extra_loss=distill_term if use_teacher else None)
+        history.append(losses | {"objective": losses.get("objective", losses["total"])})
     student.emit_log_pi = False
     student.requires_grad_(True)
     student.encoder_dtype = None

@@ -140,3 +140,64 @@ def test_distillation_loss_by_hand():
     same = distill_loss(teacher, teacher, torch.tensor([[1.0, 0.0]]), cfg)
     for value in same.values():
         torch.testing.assert_close(value, torch.tensor(0.0), atol=1e-6, rtol=0)
+
+
+# Fine-tuning is the training step with one more term (plop_deploy.train.train_step's extra_loss). ---
+
+def _samples(cfg: PLOPConfig, count: int) -> list[dict[str, torch.Tensor]]:
+    from plop_deploy.model import example_inputs
+
+    g = torch.Generator().manual_seed(1)
+    n, t = cfg.max_neighbours, cfg.horizon
+    return [{**{k: v[0] for k, v in example_inputs(cfg, seed=i).items()},
+             "ego_future": torch.cumsum(torch.rand(t, 2, generator=g), 0), "ego_future_mask": torch.ones(t),
+             "nbr_future": torch.cumsum(torch.rand(n, t, 2, generator=g), 1), "nbr_future_mask": torch.ones(n, t),
+             "seg": torch.zeros(cfg.image_size, dtype=torch.int64), "has_seg": torch.tensor(False)}
+            for i in range(count)]
+
+
+def test_train_step_minimises_and_reports_the_extra_term():
+    from plop_deploy.data.dataset import collate
+    from plop_deploy.train import train_step
+
+    cfg = PLOPConfig.preset("tiny")
+    torch.manual_seed(0)
+    model = PLOP(cfg)
+    model.emit_log_pi = True
+    batch = collate(_samples(cfg, 2))
+    seen = {}
+
+    def extra(outputs, inputs):
+        seen["inputs"] = sorted(inputs)
+        term = outputs["ego_sigma"].mean()
+        return 2.0 * term, {"sigma_mean": term}
+
+    losses = train_step(model, torch.optim.SGD(model.parameters(), lr=0.0), batch, cfg, extra_loss=extra)
+    assert seen["inputs"] == sorted(["image", "bev", "ego_past", "command", "nbr_past", "nbr_mask"])
+    assert losses["objective"] == pytest.approx(losses["total"] + 2.0 * losses["sigma_mean"], rel=1e-6)
+    assert "objective" not in train_step(model, torch.optim.SGD(model.parameters(), lr=0.0), batch, cfg)
+
+
+@pytest.mark.parametrize("distill", [True, False])
+def test_fine_tuning_runs_the_training_step(distill, monkeypatch):
+    from plop_deploy import train
+    from plop_deploy.compress.distill import FineTuneConfig, fine_tune
+
+    calls = []
+    real_step = train.train_step
+
+    def step(*args, **kwargs):
+        calls.append(kwargs.get("extra_loss") is not None)
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(train, "train_step", step)
+    cfg = PLOPConfig.preset("tiny")
+    torch.manual_seed(0)
+    teacher = PLOP(cfg).eval()
+    student, _ = prune_channels(teacher, 0.5)
+    run = fine_tune(student, _samples(cfg, 4), FineTuneConfig(steps=2, batch_size=2, distill_weight=float(distill)),
+                    teacher=teacher, progress=False)
+    assert calls == [distill, distill]
+    last = run["last_tenth"]
+    assert ("distill" in last) is distill
+    assert last["objective"] == pytest.approx(last["total"] + (last["distill"] if distill else 0.0), rel=1e-6)

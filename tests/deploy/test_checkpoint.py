@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import random
 import pickle
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -97,6 +98,25 @@ def test_code_executing_pickle_is_refused(tmp_path: Path, saved: tuple[Path, PLO
     # Sanity of the test itself: the payload does create the marker when unpickled unsafely.
     pickle.loads(raw.read_bytes())
     assert marker.exists()
+
+
+def test_only_the_pickle_protocol_warning_of_torch_load_is_silenced(tmp_path: Path, saved: tuple[Path, PLOP],
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    foreign = tmp_path / "protocol4.pt"
+    foreign.write_bytes(pickle.dumps({"format": "plop-checkpoint"}, protocol=4))  # torch warns, then cannot read it
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a warning that got through would surface as the error instead
+        with pytest.raises(CheckpointCorruptError, match="corrupt pickle"):
+            load_checkpoint(foreign)
+    real_load = torch.load
+
+    def load(*args, **kwargs):
+        warnings.warn("an unrelated warning of torch.load", UserWarning)
+        return real_load(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", load)
+    with pytest.warns(UserWarning, match="an unrelated warning of torch.load"):
+        load_checkpoint(saved[0])
 
 
 def test_truncated_and_garbage(tmp_path: Path, saved: tuple[Path, PLOP]) -> None:
