@@ -6,7 +6,7 @@ calibrated on a few real samples), then timed engine-only at batch 1 with 10 nei
 ONNX Runtime and OpenVINO with 2 threads (median of interleaved windows). Weights do not change the
 speed of a dense graph, so random weights suffice for this choice.
 
-    python benchmarks/backbones.py --data work/paper/data --out work/backbones [--only NAME ...]
+    python -m benchmarks.backbones --data work/paper/data --out work/backbones [--only NAME ...]
 
 Export runs on whatever cores the process has (pin it to one under the CPU lock); the timing phase
 needs 2 free cores. Writes OUT/backbones.json and prints a markdown table.

@@ -1,6 +1,6 @@
 """How close the bundle's convolutions run to what this machine's engine reaches at all.
 
-    python benchmarks/conv_ceiling.py BUNDLE [BUNDLE ...] --data DIR [--runs 20] [--threads 2]
+    python -m benchmarks.conv_ceiling BUNDLE [BUNDLE ...] --data DIR [--runs 20] [--threads 2]
                                       [--json OUT.json] [--markdown OUT.md]
 
 The roofline column of ``plop-bench`` compares an engine's time with the CPU's nominal peak (for
@@ -39,13 +39,12 @@ import onnx
 import onnx.utils
 from onnx import numpy_helper, shape_inference
 
-sys.path.insert(0, str(Path(__file__).parent))
-from profile_engine import drive_feeds  # noqa: E402
+from plop_runtime.bundle import load_bundle
+from plop_runtime.tools.bench import PEAK_MACS_PER_CYCLE, kernel_kind, peak_macs
+from plop_runtime.tools.replay import load_frames
+from plop_runtime.tools.sysinfo import cpu_clock_ghz, cpu_info, load_average
 
-from plop_runtime.tools.bench import PEAK_MACS_PER_CYCLE, kernel_kind, peak_macs  # noqa: E402
-from plop_runtime.bundle import load_bundle  # noqa: E402
-from plop_runtime.tools.replay import load_frames  # noqa: E402
-from plop_runtime.tools.sysinfo import cpu_clock_ghz, cpu_info, load_average  # noqa: E402
+from .profile_engine import drive_feeds
 
 PASS_THROUGH = ("Relu", "Clip", "LeakyRelu")  # ops between a convolution and its requantisation
 
@@ -307,7 +306,7 @@ def main(argv: list[str] | None = None) -> None:
         texts.append(markdown(report))
         print(texts[-1])
     print(f"({time.perf_counter() - start:.0f} s)", file=sys.stderr)
-    command = "python benchmarks/conv_ceiling.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m benchmarks.conv_ceiling " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.json:
         args.json.write_text(json.dumps({"created": created, "command": command, "reports": reports}, indent=1))
     if args.markdown:

@@ -5,7 +5,7 @@ Reads what `make edge` and benchmarks/run_edge.sh wrote under WORK/edge: the tes
 (bench-native.json: ONNX Runtime and OpenVINO as this CPU runs them; bench-avx512vnni.json and
 bench-avx2.json: OpenVINO with oneDNN capped to a CPU without AMX / without AVX-512):
 
-    python benchmarks/edge_table.py --work work [--out benchmarks/EDGE.md] [--command "..."]
+    python -m benchmarks.edge_table --work work [--out benchmarks/EDGE.md] [--command "..."]
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ import argparse
 import json
 import math
 from pathlib import Path
+
+from .targets import FPS_TARGETS
 
 K = 12
 # (name in WORK/edge, label, what made it)
@@ -47,7 +49,6 @@ RUNS = (  # (bench json, engine, column label)
     ("bench-avx512vnni", "openvino", "OpenVINO capped AVX-512 VNNI"),
     ("bench-avx2", "openvino", "OpenVINO capped AVX2"),
 )
-TARGETS = {"no-seg": 60.0, "ego-only": 70.0, "full": 30.0}
 SEED_RATIO = "50"  # the ratio whose distilled and plain fine-tunes are repeated with more seeds (run_edge.sh SEEDS)
 
 
@@ -273,7 +274,7 @@ def targets(acc: list[dict], speed: list[dict], base: dict | None, seeds: dict[s
     without AMX)."""
     column = "OpenVINO capped AVX-512 VNNI"
     out = ["## Against the issue's targets", "", "| target | measured | |", "|---|---|---|"]
-    for variant, need in TARGETS.items():
+    for variant, need in FPS_TARGETS.items():
         cands = [(row["cells"][column]["end_to_end"]["fps"], row["label"]) for row in speed
                  if row.get("variant") == variant and column in row["cells"] and "edge" in row["label"]]
         if cands:
@@ -331,7 +332,7 @@ def plot(acc: list[dict], speed: list[dict], out: Path) -> Path:
             cell = row["cells"].get("OpenVINO capped AVX-512 VNNI") or next(iter(row["cells"].values()))
             a.annotate(row["label"].replace("**", ""), ((row["macs"] or 0) / 1e9, cell["end_to_end"]["fps"]),
                        fontsize=6)
-    for need in sorted(set(TARGETS.values())):
+    for need in sorted(set(FPS_TARGETS.values())):
         a.axhline(need, color="grey", lw=0.6, ls="--")
     a.set_xscale("log")
     a.set_xlabel("G multiply-adds")

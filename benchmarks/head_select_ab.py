@@ -1,6 +1,6 @@
 """What running only the commanded ego head saves: the same graph with all four heads and with one.
 
-    python benchmarks/head_select_ab.py BUNDLE [BUNDLE ...] --data DIR [--calls 200] [--threads 2]
+    python -m benchmarks.head_select_ab BUNDLE [BUNDLE ...] --data DIR [--calls 200] [--threads 2]
                                         [--engine openvino|onnxruntime] [--json OUT.json]
 
 BUNDLE must hold the one-hot form (exported with ``plop-export --all-heads``, or by a release
@@ -23,13 +23,13 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-sys.path.insert(0, str(Path(__file__).parent))
-from profile_engine import drive_feeds  # noqa: E402
+from plop_export.head_select import select_ego_head
+from plop_runtime.bundle import load_bundle
+from plop_runtime.engines.onnxruntime import session_options
+from plop_runtime.tools.replay import load_frames
+from plop_runtime.tools.sysinfo import cpu_info, load_average
 
-from plop_export.head_select import select_ego_head  # noqa: E402
-from plop_runtime.bundle import load_bundle  # noqa: E402
-from plop_runtime.tools.replay import load_frames  # noqa: E402
-from plop_runtime.tools.sysinfo import cpu_info, load_average  # noqa: E402
+from .profile_engine import drive_feeds
 
 
 def _runner(engine: str, model_bytes: bytes, threads: int):
@@ -51,9 +51,7 @@ def _runner(engine: str, model_bytes: bytes, threads: int):
         return run
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-    session = ort.InferenceSession(model_bytes, so, providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(model_bytes, session_options(threads), providers=["CPUExecutionProvider"])
     names = [o.name for o in session.get_outputs()]
     return lambda feeds: dict(zip(names, session.run(None, feeds)))
 
@@ -111,7 +109,7 @@ def main() -> None:
         print(f"| {Path(r['bundle']).name} | {r['all_heads_ms']:.2f} | {r['one_head_ms']:.2f} | "
               f"**{r['paired_saving_ms']:.2f}** ({lo:.2f}-{hi:.2f}) | {diff:.1e} |")
     if args.json:
-        args.json.write_text(json.dumps({"command": "python benchmarks/head_select_ab.py " + " ".join(sys.argv[1:]),
+        args.json.write_text(json.dumps({"command": "python -m benchmarks.head_select_ab " + " ".join(sys.argv[1:]),
                                          "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                          "results": rows}, indent=1))
 

@@ -1,7 +1,7 @@
 """How much a checkpoint's trajectories use the camera: its test-split metrics with the images as
 stored, and with every image replaced by zeros (the normalised mean image), same samples, same model.
 
-    python benchmarks/image_ablation.py CKPT --data work/paper/data --json work/edge/no_image.json
+    python -m benchmarks.image_ablation CKPT --data work/paper/data --json work/edge/no_image.json
 
 A model whose trajectory metrics do not move when the camera goes dark reads its futures off the BEV,
 the tracks and the command alone: pruning its image encoder then cannot cost trajectory accuracy, and

@@ -1,6 +1,6 @@
 """Where the engine time goes: ONNX Runtime's profiler and OpenVINO's per-layer counters, by op type.
 
-    python benchmarks/profile_engine.py BUNDLE [BUNDLE ...] --data DIR [--runs 10] [--threads 2]
+    python -m benchmarks.profile_engine BUNDLE [BUNDLE ...] --data DIR [--runs 10] [--threads 2]
 
 Feeds are real (the runtime's InputBuilder over a drive log). Prints one Markdown table per bundle
 and engine: op type, share of the engine time, ms per inference; then the runtime's own
@@ -14,12 +14,12 @@ import collections
 import json
 import os
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from plop_runtime.bundle import load_bundle
+from plop_runtime.engines.onnxruntime import session_options
 from plop_runtime.predictor import Predictor
 from plop_runtime.tools.replay import load_frames
 from plop_runtime.stream import InputBuilder
@@ -37,10 +37,7 @@ def drive_feeds(bundle, frames):
 def profile_ort(bundle, feeds, runs: int, threads: int) -> dict[str, float]:
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-    so.enable_profiling = True
-    so.profile_file_prefix = os.path.join(tempfile.mkdtemp(), "ort")
+    so = session_options(threads, profile_prefix=os.path.join(tempfile.mkdtemp(), "ort"))
     sess = ort.InferenceSession(bundle.model_bytes, so, providers=["CPUExecutionProvider"])
     for _ in range(3):
         sess.run(None, feeds)

@@ -1,7 +1,7 @@
 """Where a tick's pre- and post-processing go, each step against the form it replaced.
 
-    python benchmarks/profile_tick.py [--data DIR] [--config paper] [--reps 60] [--gaps 5,18,90]
-    python benchmarks/profile_tick.py --in-loop BUNDLE [--engine openvino] [--data DIR]
+    python -m benchmarks.profile_tick [--data DIR] [--config paper] [--reps 60] [--gaps 5,18,90]
+    python -m benchmarks.profile_tick --in-loop BUNDLE [--engine openvino] [--data DIR]
 
 On real frames (a drive log, or the procedural drive without --data), in one process with the
 implementations interleaved (same load for both): the newest sweep reduced to cells
@@ -10,8 +10,7 @@ implementations interleaved (same load for both): the newest sweep reduced to ce
 setting, back to back and after idle gaps), and the post-processing (output checks, ranking and sampling of
 the ego and 10 neighbours on engine-shaped outputs). "NumPy form" rows run what an install
 without a C compiler runs (``plop_runtime.tick_loops``). The previous implementations are the
-references kept in ``tests/runtime/test_bev.py`` and ``test_preprocess.py`` (which prove the
-outputs bit-identical). Prints median and minimum ms of each, the cores and the load average.
+references in :mod:`benchmarks.tick_reference` (the tests prove the outputs bit-identical to them). Prints median and minimum ms of each, the cores and the load average.
 ``--in-loop BUNDLE`` times each step inside ``Predictor.step`` instead, with the bundle's engine
 running between the ticks as in ``plop-bench``'s end-to-end loop.
 """
@@ -21,13 +20,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
+from . import tick_reference as reference
 
 
 def _time(fn, reps: int, gap_s: float = 0.0) -> tuple[float, float]:
@@ -129,10 +126,6 @@ def main() -> None:
     if args.in_loop:
         in_loop(args)
         return
-    sys.path.insert(0, str(ROOT / "tests" / "runtime"))
-    from test_bev import _reference_frame_cells, _reference_render_stack
-    from test_preprocess import _reference_normalise
-
     import cv2
 
     from plop_runtime import bev
@@ -156,11 +149,11 @@ def main() -> None:
     rows = []
     load = os.getloadavg()[0]
     for _ in range(2):  # interleave the pairs twice
-        rows.append(("frame_cells, previous", _time(lambda: _reference_frame_cells(frame.lidar, frame.detections, cfg), args.reps)))
+        rows.append(("frame_cells, previous", _time(lambda: reference.frame_cells(frame.lidar, frame.detections, cfg), args.reps)))
         rows.append(("frame_cells, now", _time(lambda: bev.frame_cells(frame.lidar, frame.detections, cfg), args.reps)))
         with numpy_forms():
             rows.append(("frame_cells, now, NumPy form", _time(lambda: bev.frame_cells(frame.lidar, frame.detections, cfg), args.reps)))
-        rows.append(("render_stack (20 frames), previous", _time(lambda: _reference_render_stack(history, pose, cfg), args.reps)))
+        rows.append(("render_stack (20 frames), previous", _time(lambda: reference.render_stack(history, pose, cfg), args.reps)))
         rows.append(("render_stack (20 frames), now", _time(lambda: bev.render_stack(history, pose, cfg, out), args.reps)))
         with numpy_forms():
             rows.append(("render_stack (20 frames), now, NumPy form", _time(lambda: bev.render_stack(history, pose, cfg, out), args.reps)))
@@ -169,7 +162,7 @@ def main() -> None:
     area, linear = cfg.replace(image_resize="area"), cfg.replace(image_resize="linear")
     rows.append(("resize_image, image_resize='area'", _time(lambda: resize_image(frame.image, area), args.reps)))
     rows.append(("resize_image, image_resize='linear'", _time(lambda: resize_image(frame.image, linear), args.reps)))
-    rows.append(("normalise_image, previous (float32 arithmetic)", _time(lambda: _reference_normalise(resized, cfg, out=buf), args.reps)))
+    rows.append(("normalise_image, previous (float32 arithmetic)", _time(lambda: reference.normalise(resized, cfg, out=buf), args.reps)))
     rows.append(("normalise_image, now (lookup tables)", _time(lambda: normalise_image(resized, cfg, out=buf), args.reps)))
     with numpy_forms():
         rows.append(("normalise_image, now, NumPy form (cv2.split + cv2.LUT)", _time(lambda: normalise_image(resized, cfg, out=buf), args.reps)))

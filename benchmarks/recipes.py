@@ -1,6 +1,6 @@
 """The INT8 recipe matrix: recipe x engine x ISA, engine time and the kernels that ran.
 
-    python benchmarks/recipes.py --config paper --variant no-seg --out benchmarks/recipes.json \\
+    python -m benchmarks.recipes --config paper --variant no-seg --out benchmarks/recipes.json \\
         --markdown benchmarks/RECIPES.md [--checkpoint CKPT] [--calib DATA] [--repeats 3] [--runs 10]
 
 One FP32 graph (the checkpoint pruned to the variant, or a seeded initialisation of the config:
@@ -115,11 +115,9 @@ def _runner(engine: str, graph: str, feeds: dict, threads: int, precision: str):
     if engine == "onnxruntime":
         import onnxruntime as ort
 
-        so = ort.SessionOptions()
-        so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        so.log_severity_level = 3
-        sess = ort.InferenceSession(graph, so, providers=["CPUExecutionProvider"])
+        from plop_runtime.engines.onnxruntime import session_options
+
+        sess = ort.InferenceSession(graph, session_options(threads), providers=["CPUExecutionProvider"])
         feed = {i.name: feeds[i.name] for i in sess.get_inputs()}
         report = kernels.ort_report(Path(graph).read_bytes(), feed, precision, threads=threads, runs=2)
         return (lambda: sess.run(None, feed)), report
@@ -259,7 +257,7 @@ def main() -> None:
     meta.update(threads=args.threads, runs=args.runs, repeats=args.repeats,
                 cpu=f"{cpu['model']} ({', '.join(cpu['flags'])})", load_before=[round(x, 2) for x in load_before],
                 load_after=[round(x, 2) for x in os.getloadavg()],
-                command="python benchmarks/recipes.py " + " ".join(sys.argv[1:]),
+                command="python -m benchmarks.recipes " + " ".join(sys.argv[1:]),
                 created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     report = {"meta": meta, "rows": rows}
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")

@@ -33,7 +33,7 @@ evaluate() {  # name checkpoint
 }
 evaluate edge "$EDGE/edge.pt"
 echo "=== does the edge model use the camera? (test split, images zeroed)"
-[ -f "$EDGE/no_image.json" ] || "$BIN/python" benchmarks/image_ablation.py "$EDGE/edge.pt" --data "$PDATA" \
+[ -f "$EDGE/no_image.json" ] || "$BIN/python" -m benchmarks.image_ablation "$EDGE/edge.pt" --data "$PDATA" \
     --json "$EDGE/no_image.json"
 
 compress_one() {  # ratio-percent mode(none|distill|plain) [seed]: prune, fine-tune, score on the test split
@@ -82,5 +82,5 @@ bench bench-native onnxruntime,openvino
 bench bench-avx512vnni openvino --max-isa AVX512_CORE_VNNI
 bench bench-avx2 openvino --max-isa AVX2
 echo "=== load after: $(cut -d' ' -f1-3 /proc/loadavg)"
-"$BIN/python" benchmarks/edge_table.py --work "$WORK" --out benchmarks/EDGE.md \
+"$BIN/python" -m benchmarks.edge_table --work "$WORK" --out benchmarks/EDGE.md \
     --command "benchmarks/run_edge.sh $WORK (STEPS=$STEPS)"

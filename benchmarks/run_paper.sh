@@ -86,9 +86,9 @@ if [ ${#int8_default[@]} -gt 0 ] && [ "${CEILING:-1}" = "1" ]; then
     # Is the engine the limit? Each INT8 convolution cut out and timed alone against the same one in the graph
     # (about 10 s a bundle; CEILING=0 skips it).
     echo "=== the default INT8 bundles' convolutions, in the graph and alone (benchmarks/conv_ceiling.py)"
-    "$BIN/python" benchmarks/conv_ceiling.py "${int8_default[@]}" --data "$PDATA" --json benchmarks/ceiling.json > /dev/null
+    "$BIN/python" -m benchmarks.conv_ceiling "${int8_default[@]}" --data "$PDATA" --json benchmarks/ceiling.json > /dev/null
     ceiling=(--ceiling benchmarks/ceiling.json)
 fi
 echo "=== load after: $(cut -d' ' -f1-3 /proc/loadavg)"
-"$BIN/python" benchmarks/write_results.py benchmarks/results.json --auto benchmarks/results_auto.json \
+"$BIN/python" -m benchmarks.write_results benchmarks/results.json --auto benchmarks/results_auto.json \
     --recipes benchmarks/recipes.json --out benchmarks/RESULTS.md --command "benchmarks/run_paper.sh $WORK" "${capped[@]}" "${ceiling[@]}"

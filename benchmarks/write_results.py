@@ -1,6 +1,6 @@
 """Turn plop-bench JSON reports into benchmarks/RESULTS.md: machine, command, targets, every case.
 
-    python benchmarks/write_results.py benchmarks/results.json --out benchmarks/RESULTS.md --command "..." \\
+    python -m benchmarks.write_results benchmarks/results.json --out benchmarks/RESULTS.md --command "..." \\
         [--extra more.json ...] [--auto benchmarks/results_auto.json] [--recipes benchmarks/recipes.json] \\
         [--capped benchmarks/results_noamx.json]
 """
@@ -13,11 +13,19 @@ from pathlib import Path
 
 from plop_runtime.tools.bench import format_markdown
 
-TARGETS = [  # (label, variant, minimum end-to-end FPS) from issues 6 and 12 (an AMX machine)
-    ("no-seg (ego + neighbours), best INT8 engine, end to end", "no-seg", 60.0),
-    ("full (with segmentation), best INT8 engine, end to end", "full", 30.0),
-    ("ego-only, best INT8 engine, end to end", "ego-only", 70.0),
-]
+from .recipes import markdown as recipes_markdown
+from .targets import FPS_TARGETS, PEER_TARGETS
+
+FPS_ROWS = (  # (variant, label) of the FPS targets, in the table's order
+    ("no-seg", "no-seg (ego + neighbours), best INT8 engine, end to end"),
+    ("full", "full (with segmentation), best INT8 engine, end to end"),
+    ("ego-only", "ego-only, best INT8 engine, end to end"),
+)
+PEER_ROWS = (  # (x_torch_* field, label) of the PyTorch-peer targets
+    ("x_torch_eager", "best bundle against PyTorch eager FP32, same run"),
+    ("x_torch_compile_bf16", "best bundle against torch.compile BF16 (fair), same run"),
+    ("x_torch_pt2e_int8", "best bundle against PT2E INT8 + torch.compile, same run"),
+)
 DEFAULT_RECIPE = "quint8"
 
 
@@ -40,7 +48,8 @@ def _fps(r: dict, mode: str = "end_to_end") -> str:
 def targets_table(report: dict) -> str:
     results = report["results"]
     rows = ["| target | goal | measured (median of the windows, spread) | met |", "|---|---|---|---|"]
-    for label, variant, goal in TARGETS:
+    for variant, label in FPS_ROWS:
+        goal = FPS_TARGETS[variant]
         best = _best(results, variant, int8_default=True)
         if best is None:
             rows.append(f"| {label} | >= {goal:.0f} FPS | not measured | - |")
@@ -48,9 +57,8 @@ def targets_table(report: dict) -> str:
         fps = best["end_to_end"]["fps"]
         rows.append(f"| {label} | >= {goal:.0f} FPS | {_fps(best)} ({best['engine']}) | "
                     f"{'yes' if fps >= goal else f'no ({fps / goal:.0%} of goal)'} |")
-    for key, label, goal in (("x_torch_eager", "best bundle against PyTorch eager FP32, same run", 15.0),
-                             ("x_torch_compile_bf16", "best bundle against torch.compile BF16 (fair), same run", 2.5),
-                             ("x_torch_pt2e_int8", "best bundle against PT2E INT8 + torch.compile, same run", 1.5)):
+    for key, label in PEER_ROWS:
+        goal = PEER_TARGETS[key]
         best = _best([r for r in results if key in r.get("end_to_end", {})])
         ratio = best["end_to_end"].get(key) if best else None
         if ratio is None:
@@ -92,14 +100,16 @@ def capped_targets_table(report: dict) -> str:
                     f"{100 * roof['fraction']:.1f} % = {1 / roof['fraction']:.2f}x the roofline time "
                     f"({best['variant']} {best['engine']}, engine {_fps(best, 'engine_only')}) | "
                     f"{'yes' if roof['fraction'] >= 1 / 1.5 else 'no'} |")
-    peer = _best([r for r in results if "x_torch_compile_bf16" in r["end_to_end"]])
+    key, label = PEER_ROWS[1]
+    goal = PEER_TARGETS[key]
+    peer = _best([r for r in results if key in r["end_to_end"]])
     if peer is None:
-        rows.append("| best bundle against torch.compile BF16 (fair), same run | >= 2.5x | not measured | - |")
+        rows.append(f"| {label} | >= {goal}x | not measured | - |")
     else:
-        ratio = peer["end_to_end"]["x_torch_compile_bf16"]
-        rows.append(f"| best bundle against torch.compile BF16 (fair), same run | >= 2.5x | {ratio:.2f}x "
+        ratio = peer["end_to_end"][key]
+        rows.append(f"| {label} | >= {goal}x | {ratio:.2f}x "
                     f"({peer['variant']} {peer['precision']} {peer['engine']}, {_fps(peer)}) | "
-                    f"{'yes' if ratio >= 2.5 else 'no'} |")
+                    f"{'yes' if ratio >= goal else 'no'} |")
     return "\n".join(rows)
 
 
@@ -152,16 +162,14 @@ def auto_table(auto: dict) -> str:
 
 
 def recipes_table(recipes: dict) -> str:
-    from recipes import markdown  # benchmarks/recipes.py
-
-    return markdown(recipes)
+    return recipes_markdown(recipes)
 
 
 def ceiling_table(ceiling: dict, report: dict) -> str:
     """Each default INT8 bundle's convolutions in the graph against the same convolutions alone
     (benchmarks/conv_ceiling.py), beside the engine time each FPS / PT2E target leaves in this run."""
-    goals = {variant: goal for _, variant, goal in TARGETS}
-    rows = ["| bundle | engine p50, this run | engine budget: FPS goal | engine budget: 1.5x PT2E | convolutions in "
+    goals, pt2e_goal = FPS_TARGETS, PEER_TARGETS["x_torch_pt2e_int8"]
+    rows = [f"| bundle | engine p50, this run | engine budget: FPS goal | engine budget: {pt2e_goal}x PT2E | convolutions in "
             "the graph | the same alone | graph / alone | in the graph, G MAC/s (of nominal peak) | fastest alone, "
             "G MAC/s (of nominal peak) | all convolutions at the fastest rate | other layers |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -181,7 +189,7 @@ def ceiling_table(ceiling: dict, report: dict) -> str:
             if variant in goals:
                 budget = f"{1e3 / goals[variant] - tick:.2f} ms ({goals[variant]:.0f} FPS - {tick:.2f} tick)"
             if pt2e is not None:
-                budget_pt2e = f"{1e3 / (1.5 * pt2e['end_to_end']['fps']) - tick:.2f} ms"
+                budget_pt2e = f"{1e3 / (pt2e_goal * pt2e['end_to_end']['fps']) - tick:.2f} ms"
         rows.append(
             f"| {variant} ({Path(c.get('bundle', '?')).name}) | {engine} | {budget} | {budget_pt2e} "
             f"| {s['graph_ms']:.2f} ms | {s['alone_ms']:.2f} ms | {s['graph_ms'] / s['alone_ms']:.2f} "
@@ -207,10 +215,10 @@ def cap_description(cap: str) -> str:
 
 
 def cap_calibration(cap: str) -> str:
-    """What is known of the proxy's bias for ``cap`` (appended to a sentence)."""
+    """What is known of the proxy's bias for ``cap`` (appended to a sentence); no figure: a measurement on
+    the real CPU belongs to its own report."""
     if str(cap).upper() == "AVX512_CORE_BF16":
-        return ("; Zen 4 also issues 512-bit operations on 256-bit units (the earlier EPYC measured VGG16 no-seg "
-                "INT8 at 10.9-13.6 FPS end to end)")
+        return "; Zen 4 also issues 512-bit operations on 256-bit units"
     return ""
 
 
@@ -296,7 +304,8 @@ def main() -> None:
                  "(PERF_COUNT, which make small layers slower than in an unprofiled call). Graph / alone near 1: "
                  "the graph costs its convolutions nothing; what is left is the kernel at each shape. The engine "
                  "budgets are what a target leaves for the engine after this run's tick (pre + post) of the same "
-                 "case: 1000 / goal FPS - tick, and for 1.5x PT2E, the PT2E peer's end-to-end time / 1.5 - tick.", "",
+                 f"case: 1000 / goal FPS - tick, and for {PEER_TARGETS['x_torch_pt2e_int8']}x PT2E, the PT2E peer's "
+                 f"end-to-end time / {PEER_TARGETS['x_torch_pt2e_int8']} - tick.", "",
                  ceiling_table(ceiling, report), ""]
     if args.capped and Path(args.capped).is_file():
         capped = json.loads(Path(args.capped).read_text())
@@ -313,7 +322,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).parent))
     main()

@@ -31,7 +31,7 @@ from . import tick_loops
 from .config import PLOPConfig
 from .errors import InputError
 from .frames import Detections
-from .geometry import box_points, relative_pose
+from .geometry import box_points
 
 # Whole lidar counts per bin whose log1p the compiled binning looks up (16 kB); larger ones go to np.log1p.
 LOG1P_TABLE = 4096
@@ -207,46 +207,6 @@ def _cells_compiled(pts: np.ndarray, boxes: np.ndarray, cls: np.ndarray, state: 
     return cells, stats
 
 
-def transform_cells(cells: FrameCells, pose_from: np.ndarray, pose_to: np.ndarray) -> FrameCells:
-    """Move a frame's cells from the ego frame at ``pose_from`` into the one at ``pose_to`` (world poses)."""
-    if len(cells) == 0:
-        return cells
-    rot, t = relative_pose(pose_from, pose_to)
-    x = rot[0, 0] * cells.x + rot[0, 1] * cells.y + t[0]
-    y = rot[1, 0] * cells.x + rot[1, 1] * cells.y + t[1]
-    return FrameCells(x, y, cells.n, cells.lidar, cells.cls, cells.state)
-
-
-def render_frame(cells: FrameCells, config: PLOPConfig, out: np.ndarray) -> None:
-    """Bin cells (already in the current ego frame) into ``out`` of shape (5, X, Y), zeroed by the caller."""
-    if len(cells) == 0:
-        return
-    nx, ny = config.bev_size
-    x0, y0, c = config.bev_x_range[0], config.bev_y_range[0], config.bev_cell
-    flat, inside = _cell_index(cells.x, cells.y, x0, y0, c, nx, ny)
-    if len(flat) == 0:
-        return
-    n = cells.n[inside]
-    size = nx * ny
-    w = np.bincount(flat, weights=n, minlength=size)
-    sx = np.bincount(flat, weights=n * cells.x[inside], minlength=size)
-    sy = np.bincount(flat, weights=n * cells.y[inside], minlength=size)
-    lid = np.bincount(flat, weights=cells.lidar[inside], minlength=size)
-    occ = np.flatnonzero(w)
-    ix, iy = occ // ny, occ % ny
-    out[0, ix, iy] = (sx[occ] / w[occ] - (x0 + (ix + 0.5) * c)) / c
-    out[1, ix, iy] = (sy[occ] / w[occ] - (y0 + (iy + 0.5) * c)) / c
-    out[4, ix, iy] = np.log1p(lid[occ])
-    # Codes are 0 for pure lidar cells, so only vehicle cells need the (slow) unbuffered maximum.
-    cls, state = cells.cls[inside], cells.state[inside]
-    coded = np.flatnonzero((cls > 0) | (state > 0))
-    if len(coded):
-        codes = np.zeros((2, size), np.int64)
-        np.maximum.at(codes[0], flat[coded], state[coded].astype(np.int64))
-        np.maximum.at(codes[1], flat[coded], cls[coded].astype(np.int64))
-        out[2:4] = codes.reshape(2, nx, ny)
-
-
 def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_pose: np.ndarray,
                  config: PLOPConfig, out: np.ndarray | None = None) -> np.ndarray:
     """The model's BEV (5, F, X, Y) float32 from the last F frames' cells, oldest first.
@@ -258,8 +218,8 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
     One pass over every frame's cells: each frame's cells are moved into the current ego frame,
     all frames are binned together into the flat (F * X * Y) grid (frame k at offset k * X * Y),
     and the five planes are written with one scatter each. Per cell this is the same float64
-    arithmetic in the same order as binning frame by frame (:func:`render_frame`): the result is
-    bit-identical (``tests/runtime/test_bev.py`` checks it against the frame-by-frame form), at a
+    arithmetic in the same order as binning frame by frame (``benchmarks/tick_reference.py``): the result
+    is bit-identical (``tests/runtime/test_bev.py`` checks it against that frame-by-frame form), at a
     fraction of the per-frame NumPy call overhead (about 20 calls per frame before).
 
     The binning runs compiled (``plop_runtime/_tick.c``, the same float64 operations cell by
@@ -281,7 +241,7 @@ def render_stack(history: list[tuple[FrameCells, np.ndarray] | None], current_po
         out.fill(0.0)
     if not parts:
         return out
-    # relative_pose for every kept frame at once: the same float64 operations, element by element.
+    # geometry.relative_pose for every kept frame at once: the same float64 operations, element by element.
     poses = np.array([pose for _, (_, pose) in parts], np.float64).reshape(-1, 3)  # (P, 3)
     xt, yt, at = (float(v) for v in current_pose)
     c, s = np.cos(poses[:, 2] - at), np.sin(poses[:, 2] - at)  # (P,)

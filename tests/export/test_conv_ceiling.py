@@ -2,26 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import onnx
 import pytest
 
+from benchmarks import conv_ceiling
 from plop_export.onnx_export import export_onnx
 from plop_export.prune import prune
 from plop_export.quantize import QuantConfig, quantize
 from plop_export.verify import parity_feeds
-
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-
-
-def _ceiling():
-    spec = importlib.util.spec_from_file_location("conv_ceiling", BENCHMARKS / "conv_ceiling.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +26,7 @@ def int8_graph(tiny_model, samples, tmp_path_factory):
 
 
 def test_every_quantised_convolution_is_found_with_its_multiply_adds(int8_graph):
-    c = _ceiling()
+    c = conv_ceiling
     model_bytes, feeds = int8_graph
     model = c.static_model(model_bytes, feeds)
     convs = c.quantised_convs(model)
@@ -54,7 +45,7 @@ def test_every_quantised_convolution_is_found_with_its_multiply_adds(int8_graph)
 def test_the_cut_out_convolution_computes_what_it_does_in_the_graph(int8_graph):
     """Fed the tensor the whole graph gives it, the extracted convolution writes the graph's own output."""
     ort = pytest.importorskip("onnxruntime")
-    c = _ceiling()
+    c = conv_ceiling
     model_bytes, feeds = int8_graph
     model = c.static_model(model_bytes, feeds)
     conv = c.quantised_convs(model)[-1]
@@ -69,7 +60,7 @@ def test_the_cut_out_convolution_computes_what_it_does_in_the_graph(int8_graph):
 
 def test_measure_times_each_convolution_in_the_graph_and_alone(int8_graph):
     pytest.importorskip("openvino")
-    c = _ceiling()
+    c = conv_ceiling
     model_bytes, feeds = int8_graph
     report = c.measure_model(model_bytes, feeds, runs=2, threads=1)
     s = report["summary"]
@@ -82,7 +73,7 @@ def test_measure_times_each_convolution_in_the_graph_and_alone(int8_graph):
 
 def test_a_float_graph_is_refused_by_name(tiny_model, samples, tmp_path):
     pytest.importorskip("openvino")
-    c = _ceiling()
+    c = conv_ceiling
     pruned = prune(tiny_model, "no-seg", measure=False)
     fp32 = export_onnx(pruned, tmp_path / "fp32.onnx")
     feeds, _ = parity_feeds(pruned, samples, count=1)

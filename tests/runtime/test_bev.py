@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from plop_runtime.bev import FrameCells, frame_cells, render_stack, transform_cells
+from benchmarks import tick_reference as reference
+from plop_runtime.bev import FrameCells, frame_cells, render_stack
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import InputError
 from plop_runtime.frames import Detections
@@ -122,7 +123,7 @@ def test_cells_outside_the_grid_come_in_when_the_ego_drives_on():
     cells, stats = frame_cells(np.array([[70.4, 0.0, 1.0]]), Detections.empty(), CFG)
     assert stats.out_of_range == 0 and len(cells) == 1
     now = np.array([20.0, 0.0, 0.0])
-    moved = transform_cells(cells, ORIGIN, now)
+    moved = reference.transform_cells(cells, ORIGIN, now)
     np.testing.assert_allclose([moved.x[0], moved.y[0]], [50.4, 0.0])
     bev = render_stack([None] * (F - 1) + [(cells, ORIGIN)], now, CFG)
     np.testing.assert_allclose(bev[0, -1, 110, 10], 0.4, atol=1e-6)
@@ -138,60 +139,7 @@ def test_out_buffer_is_reused():
 
 
 # The one-pass rasteriser is bit-identical to the step-by-step one it replaced (issue 12) ----------
-# The previous implementation is kept here, verbatim in its arithmetic, as the reference.
-
-def _reference_frame_cells(lidar, detections, config):
-    from plop_runtime.bev import FrameCells, SweepStats, _capture_grid, _cell_index, valid_boxes
-    from plop_runtime.geometry import box_points
-
-    pts = np.asarray(lidar).astype(np.float64, copy=False)
-    stats = SweepStats(points_in=len(pts))
-    finite = np.isfinite(pts[:, :3]).all(axis=1)
-    stats.non_finite = int(len(pts) - finite.sum())
-    above = finite & (pts[:, 2] >= config.lidar_ground_z)
-    stats.ground = int(finite.sum() - above.sum())
-    pts = pts[above]
-    box = np.asarray(detections.box, np.float64).reshape(-1, 5)
-    ok = valid_boxes(box)
-    stats.detections_invalid = int(len(box) - ok.sum())
-    corners = box_points(box[ok]).reshape(-1, 2)
-    det_cls = np.repeat(np.asarray(detections.cls, np.int64)[ok] + 1, 5)
-    det_state = np.repeat(np.asarray(detections.state, np.int64)[ok] + 1, 5)
-    x0, y0, nx, ny = _capture_grid(config)
-    c = config.bev_cell
-    lid_flat, lid_in = _cell_index(pts[:, 0], pts[:, 1], x0, y0, c, nx, ny)
-    box_flat, box_in = _cell_index(corners[:, 0], corners[:, 1], x0, y0, c, nx, ny)
-    stats.out_of_range = int(len(pts) - lid_in.sum())
-    size = nx * ny
-    flat = np.concatenate([lid_flat, box_flat])
-    px = np.concatenate([pts[lid_in, 0], corners[box_in, 0]])
-    py = np.concatenate([pts[lid_in, 1], corners[box_in, 1]])
-    n = np.bincount(flat, minlength=size)
-    occupied = np.flatnonzero(n)
-    if len(occupied) == 0:
-        return FrameCells.empty(), stats
-    sx = np.bincount(flat, weights=px, minlength=size)
-    sy = np.bincount(flat, weights=py, minlength=size)
-    lid = np.bincount(lid_flat, minlength=size)
-    cls = np.zeros(size, np.int64)
-    st = np.zeros(size, np.int64)
-    np.maximum.at(cls, box_flat, det_cls[box_in])
-    np.maximum.at(st, box_flat, det_state[box_in])
-    w = n[occupied].astype(np.float64)
-    return FrameCells(sx[occupied] / w, sy[occupied] / w, w, lid[occupied].astype(np.float64),
-                      cls[occupied].astype(np.int8), st[occupied].astype(np.int8)), stats
-
-
-def _reference_render_stack(history, current_pose, config):
-    from plop_runtime.bev import render_frame
-
-    nx, ny = config.bev_size
-    out = np.zeros((5, config.bev_frames, nx, ny), np.float32)
-    for k, entry in enumerate(history):
-        if entry is not None:
-            render_frame(transform_cells(entry[0], entry[1], np.asarray(current_pose, np.float64)), config, out[:, k])
-    return out
-
+# The previous implementation, verbatim in its arithmetic, is the reference (benchmarks/tick_reference.py).
 
 def _drive(seed: int, frames: int = 20, points: int = 4000, config=CFG):
     """Random sweeps with NaN / Inf, ground and far points, boxes (some invalid), a turning ego."""
@@ -220,7 +168,7 @@ def test_frame_cells_bit_identical_to_the_reference(seed, tick_form):
         for lidar in (pts, pts.astype(np.float64), pts[:, :3], pts.astype(">f4"),
                       np.nan_to_num(pts, posinf=1e3, neginf=-1e3).astype(np.int32)):
             got, got_stats = frame_cells(lidar, det, CFG)
-            ref, ref_stats = _reference_frame_cells(lidar, det, CFG)
+            ref, ref_stats = reference.frame_cells(lidar, det, CFG)
             assert got_stats == ref_stats
             for field in ("x", "y", "n", "lidar", "cls", "state"):
                 a, b = getattr(got, field), getattr(ref, field)
@@ -234,14 +182,14 @@ def test_render_stack_bit_identical_to_the_frame_by_frame_reference(seed, cell, 
     drive = _drive(seed)
     for p, d, _ in drive[:2]:
         got_cells, got_stats = frame_cells(p, d, cfg)
-        ref_cells, ref_stats = _reference_frame_cells(p, d, cfg)
+        ref_cells, ref_stats = reference.frame_cells(p, d, cfg)
         assert got_stats == ref_stats and got_cells.packed.tobytes() == ref_cells.packed.tobytes()
     history = [(frame_cells(p, d, cfg)[0], pose) for p, d, pose in drive]
     history[3] = None  # a missing frame
     history[5] = (frame_cells(np.zeros((0, 3)), Detections.empty(), cfg)[0], drive[5][2])  # an empty sweep
     now = drive[-1][2]
     got = render_stack(history, now, cfg, out=np.full(cfg.bev_shape, 3.0, np.float32))
-    ref = _reference_render_stack(history, now, cfg)
+    ref = reference.render_stack(history, now, cfg)
     assert got.dtype == ref.dtype and got.tobytes() == ref.tobytes()
     assert np.count_nonzero(got[2]) > 0 and np.count_nonzero(got[4]) > 100  # codes and lidar both exercised
 
@@ -263,7 +211,7 @@ def test_render_stack_edge_cells_bit_identical(tick_form):
             cells = FrameCells(x + 1e4, y, n, n, cells.cls, cells.state)  # every cell far outside the grid
         history.append((cells, np.array([0.7 * k, -0.1 * k, 0.02 * k])))
     got = render_stack(history, history[-1][1], CFG)
-    ref = _reference_render_stack(history, history[-1][1], CFG)
+    ref = reference.render_stack(history, history[-1][1], CFG)
     assert got.tobytes() == ref.tobytes()
     assert not got[:, 4].any() and got[4].any()
 
@@ -284,7 +232,7 @@ def test_render_stack_sparse_frames_and_large_lidar_counts_bit_identical(tick_fo
     history[7] = (cells, np.array([1.0, 0.5, 0.0]))
     now = np.array([2.0, 0.4, -0.05])
     got = render_stack(history, now, CFG, out=np.full(CFG.bev_shape, np.nan, np.float32))
-    ref = _reference_render_stack(history, now, CFG)
+    ref = reference.render_stack(history, now, CFG)
     assert got.tobytes() == ref.tobytes()
     assert np.count_nonzero(got[4, 2]) == 5 and not got[:, [0, 1, 3, 6, 8, F - 1]].any()
 

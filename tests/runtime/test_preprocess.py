@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from benchmarks import tick_reference as reference
 from plop_runtime.config import PLOPConfig
 from plop_runtime.errors import DataError, InputError
 from plop_runtime.frames import Detections
@@ -114,23 +115,12 @@ def test_normalise_values_and_buffer():
     np.testing.assert_allclose(preprocess_image(np.repeat(np.repeat(img, 2, 0), 2, 1), SMALL), res, atol=1e-5)
 
 
-
-def _reference_normalise(img, config, out=None):
-    """The elementwise float32 form normalise_image had before its lookup tables."""
-    std = np.asarray(config.image_std, np.float32)
-    scale = (1.0 / (255.0 * std)).reshape(3, 1, 1)
-    bias = (np.asarray(config.image_mean, np.float32) / std).reshape(3, 1, 1)
-    out = np.multiply(img.transpose(2, 0, 1), scale, out=out)  # (3, H, W) float32
-    out -= bias
-    return out
-
-
 @pytest.mark.parametrize("mean, std", [(None, None), ((0.1, 0.9, 0.33), (0.01, 2.0, 0.7))])
 def test_normalise_tables_bit_identical_to_the_arithmetic(mean, std, tick_form):
     cfg = SMALL if mean is None else SMALL.replace(image_mean=mean, image_std=std)
     img = np.concatenate([np.arange(256, dtype=np.uint8).reshape(8, 32), RNG.integers(0, 256, (24, 32), dtype=np.uint8)])
     img = np.stack([img, img[::-1], img.T], axis=-1)  # (32, 32, 3): every value in every channel
-    ref = _reference_normalise(img, cfg)
+    ref = reference.normalise(img, cfg)
     out = np.full((3, 32, 32), np.nan, np.float32)
     assert normalise_image(img, cfg, out=out) is out and out.tobytes() == ref.tobytes()
     assert normalise_image(np.asfortranarray(img), cfg).tobytes() == ref.tobytes()  # a strided input

@@ -2,22 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
+import re
 
-BENCHMARKS = Path(__file__).resolve().parents[2] / "benchmarks"
-
-
-def _writer():
-    sys.path.insert(0, str(BENCHMARKS))
-    try:
-        spec = importlib.util.spec_from_file_location("write_results", BENCHMARKS / "write_results.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        return module
-    finally:
-        sys.path.remove(str(BENCHMARKS))
+from benchmarks import targets, write_results
 
 
 def _case(engine: str, e2e: float, engine_fps: float | None = None, fraction: float | None = None,
@@ -34,7 +21,7 @@ def _case(engine: str, e2e: float, engine_fps: float | None = None, fraction: fl
 
 
 def test_capped_targets_take_the_fastest_engine_and_the_same_run_ratio():
-    w = _writer()
+    w = write_results
     report = {"results": [_case("onnxruntime", 11.0, 12.0, 0.50, 1.9), _case("openvino", 13.0, 15.0, 0.70, 2.6),
                           _case("torch-compile-bf16", 5.0)]}
     table = w.capped_targets_table(report)
@@ -49,15 +36,17 @@ def test_capped_targets_take_the_fastest_engine_and_the_same_run_ratio():
 
 
 def test_capped_section_names_the_cpus_of_its_own_cap():
-    w = _writer()
+    w = write_results
     assert "Zen 4" in w.cap_description("AVX512_CORE_BF16") and "Zen 4" in w.cap_calibration("avx512_core_bf16")
+    # What a real CPU measured belongs to that CPU's own report, not to text generated for another run.
+    assert not re.search(r"\d+(\.\d+)?(-\d+(\.\d+)?)? FPS", w.cap_calibration("AVX512_CORE_BF16"))
     assert "AVX2 only" in w.cap_description("AVX2") and w.cap_calibration("AVX2") == ""
     assert "AVX-512" not in w.cap_description("AVX2_VNNI").split("but")[0]
     assert w.cap_description("SSE41") == "a CPU whose best ISA is SSE41"
 
 
 def test_tick_target_is_given_per_deployed_variant_beside_every_case():
-    w = _writer()
+    w = write_results
 
     def case(variant, precision, engine, fps, pre, post):
         return {"engine": engine, "variant": variant, "precision": precision, "quantization": {"activation_type": "quint8"},
@@ -81,7 +70,7 @@ def _ceiling_report(bundle: str, variant: str) -> dict:
 
 
 def test_ceiling_rows_give_the_engine_budget_each_target_leaves_after_the_same_cases_tick():
-    w = _writer()
+    w = write_results
     ours = {"engine": "openvino", "variant": "ego-only", "precision": "int8", "bundle": "/abs/work/paper/bundles/ego-only-int8",
             "end_to_end": {"fps": 62.0, "preprocess_ms": 1.0, "postprocess_ms": 0.5}, "engine_only": {"fps": 70.0, "p50_ms": 14.0}}
     pt2e = {"engine": "torch-pt2e-int8", "variant": "ego-only", "precision": "int8-pt2e", "end_to_end": {"fps": 40.0}}
@@ -93,3 +82,12 @@ def test_ceiling_rows_give_the_engine_budget_each_target_leaves_after_the_same_c
     assert "| 14.00 ms | 12.79 ms (70 FPS - 1.50 tick) | 15.17 ms |" in ego
     assert "| 12.00 ms | 12.50 ms | 0.96 |" in ego and "| 2250 (45%) |" in ego and "| 2.50 ms |" in ego
     assert other.startswith("| no-seg (no-seg-int8) | - | - | - |")  # no case of that bundle in the run
+
+
+def test_fps_targets_are_the_ones_of_benchmarks_targets(monkeypatch):
+    case = {"engine": "openvino", "variant": "ego-only", "precision": "int8", "quantization": {"activation_type": "quint8"},
+            "end_to_end": {"fps": 50.0, "preprocess_ms": 1.0, "postprocess_ms": 0.1, "preprocess_share": 0.02,
+                           "postprocess_share": 0.01}}
+    monkeypatch.setitem(targets.FPS_TARGETS, "ego-only", 40.0)
+    row = next(line for line in write_results.targets_table({"results": [case]}).splitlines() if "ego-only" in line)
+    assert "| >= 40 FPS | 50.0 FPS (openvino) | yes |" in row
