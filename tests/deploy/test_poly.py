@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from plop_deploy.loss import _mode_means
+from plop_deploy.loss import mode_means
 from plop_deploy.model import PLOP, MixtureHead
 from plop_runtime import poly
 from plop_runtime.config import PLOPConfig
@@ -22,14 +22,14 @@ def test_loss_means_are_the_runtime_basis_bit_for_bit(horizon: int, dt: float, d
     basis = poly.basis(poly.time_grid(horizon, dt), degree)  # (T, D) float64
     # One-hot coefficients read the basis back out column by column: any re-computation shows.
     eye = torch.eye(degree, dtype=dtype)  # (D, D)
-    got = _mode_means(eye, horizon, dt).numpy()  # (D, T)
+    got = mode_means(eye, horizon, dt).numpy()  # (D, T)
     np.testing.assert_array_equal(got, basis.T.astype(got.dtype))
 
 
 def test_loss_means_equal_runtime_evaluate() -> None:
     rng = np.random.default_rng(0)
     coef = rng.normal(size=(3, 5, 2, 4))  # (B, K, 2, D)
-    got = _mode_means(torch.from_numpy(coef), 40, 0.1).numpy()  # (B, K, 2, T)
+    got = mode_means(torch.from_numpy(coef), 40, 0.1).numpy()  # (B, K, 2, T)
     want = poly.evaluate(coef, poly.time_grid(40, 0.1))
     # Same basis bits; only the order of the four-term sums may differ between the two einsums.
     np.testing.assert_allclose(got, want, rtol=1e-15, atol=1e-13)
