@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import filecmp
+import json
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +56,11 @@ def test_synthesize_writes_logs_that_round_trip(tmp_path):
         np.testing.assert_array_equal(log.seg(fr.index), fr.label)  # PNG is lossless
         assert got.image.shape == (90, 160, 3)
         assert np.abs(got.image.astype(int) - fr.image).mean() < 4.0  # JPEG quality 95
+    truth = log.truth()  # the simulator's ground truth, one column per field (issue 24)
+    assert set(truth) == set(sim[0].truth) and all(v.shape == (25,) for v in truth.values())
+    assert truth["speed"].tolist() == [fr.truth["speed"] for fr in sim]
+    assert json.loads((folders[1] / "synth.json").read_text())["staged"]["signal"] in (
+        "none", "turns_red", "red", "turns_green", "as_is")
 
 
 def test_same_seed_is_byte_identical_and_scenes_are_independent(tmp_path):

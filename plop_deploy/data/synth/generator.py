@@ -31,7 +31,17 @@ from .traffic import DETECTION_RANGE, DT, Traffic
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1
+# Version 2 (issue 24): the situations only the sensors reveal are staged around the ego and made visible:
+# a light on its route turns yellow or red while it approaches (or turns green while it waits), a queue
+# stands at a red line, its leader brakes hard, a pedestrian crosses in front; signal heads are larger
+# and hang over the lane too; the ego starts before a mid-block light as it does before a junction; the
+# drive log carries the ego's ground truth (truth.npz). Version 1 had none of this.
+GENERATOR_VERSION = 2
+# Scene-level staging (version 2): how often each situation is set up around the ego.
+SIGNAL_STAGING = {"turns_red": 0.35, "red": 0.25, "turns_green": 0.25, "as_is": 0.15}
+QUEUE_CARS = (0, 4)  # cars placed standing at a red line ahead of the ego (uniform integer range)
+LEAD_BRAKE_P = 0.45
+PED_CROSS_P = 0.25
 WARMUP_STEPS = 80  # 8 s of traffic before the first frame, so queues and gaps look lived-in
 SOURCE = "synthetic"
 _LAMP = {"red": pal.LAMP_RED, "yellow": pal.LAMP_YELLOW, "green": pal.LAMP_GREEN}
@@ -69,6 +79,7 @@ class Scene:
     camera: Camera
     lidar: Lidar
     frames: Iterator[SimFrame]
+    staged: dict  # stage_situations: what was set up around the ego
 
 
 def scene_id(seed: int, index: int) -> str:
@@ -96,7 +107,8 @@ def simulate_scene(seed: int, index: int, frames: int = 200, camera_size: tuple[
     ``render=False`` skips the camera (image and label are None).
     """
     _check(seed, None, frames, camera_size)
-    rng_layout, rng_traffic, rng_sensor = (np.random.default_rng(s) for s in np.random.SeedSequence([int(seed), int(index)]).spawn(3))
+    rng_layout, rng_traffic, rng_sensor, rng_stage = (
+        np.random.default_rng(s) for s in np.random.SeedSequence([int(seed), int(index)]).spawn(4))
     kinds = sorted(LAYOUTS)
     pick = kinds[int(rng_layout.integers(len(kinds)))]
     lay = build_layout(layout or pick, rng_layout)
@@ -105,10 +117,30 @@ def simulate_scene(seed: int, index: int, frames: int = 200, camera_size: tuple[
     for _ in range(WARMUP_STEPS):
         traffic.step()
     traffic.place_ego(frames)
+    staged = stage_situations(traffic, rng_stage, frames)
     camera = Camera(int(camera_size[0]), int(camera_size[1]))
     lidar = Lidar()
     return Scene(scene_id(seed, index), lay, traffic, camera, lidar,
-                 _run(lay, traffic, camera, lidar, rng_sensor, frames, render))
+                 _run(lay, traffic, camera, lidar, rng_sensor, frames, render), staged)
+
+
+def stage_situations(traffic: Traffic, rng: np.random.Generator, frames: int) -> dict:
+    """Set up, around the placed ego, the situations only its sensors reveal (generator version 2): the
+    light on its route (:data:`SIGNAL_STAGING`, with a standing queue when it shows red), its leader's
+    hard braking (:data:`LEAD_BRAKE_P`) and a pedestrian crossing ahead (:data:`PED_CROSS_P`) at a time
+    inside the scene. Decisions come from ``rng`` (the scene's own staging stream); returns them."""
+    kinds = list(SIGNAL_STAGING)
+    kind = kinds[int(rng.choice(len(kinds), p=list(SIGNAL_STAGING.values())))]
+    queue = int(rng.integers(QUEUE_CARS[0], QUEUE_CARS[1]))
+    signal = traffic.stage_signal(kind)
+    staged: dict = {"signal": signal, "queue": traffic.stage_queue(queue) if signal == "red" else 0, "events": []}
+    span = frames * DT
+    for kind, p, lo, hi in (("lead_brake", LEAD_BRAKE_P, 1.5, span - 5.0), ("ped_cross", PED_CROSS_P, 1.5, span - 6.0)):
+        if rng.random() < p and hi > lo:
+            t = traffic.t + float(rng.uniform(lo, hi))
+            traffic.schedule(t, kind)
+            staged["events"].append({"kind": kind, "t": round(t - traffic.t, 2)})
+    return staged
 
 
 def _run(lay: Layout, traffic: Traffic, camera: Camera, lidar: Lidar, rng: np.random.Generator, frames: int,
@@ -118,7 +150,7 @@ def _run(lay: Layout, traffic: Traffic, camera: Camera, lidar: Lidar, rng: np.ra
         for i, signal, group in lay.lamps:
             colours[i] = pal.colour("lamp", _LAMP[signal.state(group, traffic.t)])
         static = Solids(lay.solids.box, colours, lay.solids.cls, lay.solids.intensity)
-        world = Solids.concat([static, traffic.vehicle_solids(), traffic.peds.solids()])
+        world = Solids.concat([static, traffic.vehicle_solids(), traffic.peds.solids(), traffic.crosser_solids()])
         pose = traffic.ego_pose()
         ego_frame = to_ego(world, pose)
         sweep = lidar.sweep(ego_frame, rng)
@@ -166,6 +198,7 @@ def write_scene(out: str | Path, seed: int, index: int, frames: int = 200,
     junction = scene.layout.junctions[0].control if scene.layout.junctions else None
     meta = {"generator": "plop_deploy.data.synth", "version": GENERATOR_VERSION, "seed": int(seed), "index": int(index),
             "layout": scene.layout.kind, "junction_control": junction, "speed_limit": round(scene.layout.speed_limit, 3),
+            "staged": scene.staged,
             "lidar": {"mount_z": scene.lidar.mount_z, "rings_deg": list(scene.lidar.rings_deg),
                       "azimuth_step_deg": scene.lidar.azimuth_step_deg, "max_range": scene.lidar.max_range,
                       "noise": scene.lidar.noise, "min_z": scene.lidar.min_z}}

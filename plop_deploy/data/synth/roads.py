@@ -25,6 +25,10 @@ SHOULDER = 2.2  # m, parking strip between the outer lane and the kerb
 SIDEWALK = 2.5  # m
 JUNCTION_EDGE = 9.0  # m from a junction centre to where its arms' sidewalks start
 STOP_DIST = 12.5  # m from a junction centre to its stop lines (junction edge + crosswalk)
+# Lit face of a signal head, m (square). Generator version 2: 0.6 m (was 0.26 x 0.3), and an overhead head
+# over each signalised lane, so that the light's state spans a few pixels of the small preset's 96 x 176
+# camera at 30-50 m (measured: 1-2 dark pixels at 29 m with version 1's lamps).
+LAMP_FACE = 0.6
 ARM_LENGTH = 320.0  # m
 ROAD_LENGTH = 720.0  # m, straight and curved layouts
 LAT_ACCEL = 2.2  # m/s2 comfortable lateral acceleration, sets the speed cap in curves
@@ -316,10 +320,24 @@ class _Builder:
         self.box(q[0], q[1], facing, 0.04, size, 2.1, 2.1 + size, pal.colour("sign_plate", plate), 0.95)
 
     def traffic_light(self, p: np.ndarray, facing: float, signal: Signal, group: int) -> None:
+        """A signal post at the kerb: housing 0.7 m wide, its lit face LAMP_FACE m square at 3.2 m."""
         self.box(p[0], p[1], facing, 0.16, 0.16, 0.0, 3.0, pal.colour("sign_post"), 0.5)
-        self.box(p[0], p[1], facing, 0.3, 0.36, 3.0, 4.0, pal.colour("light_housing"), 0.3)
-        q = p + 0.17 * unit(facing)
-        i = self.box(q[0], q[1], facing, 0.04, 0.26, 3.35, 3.65, pal.colour("lamp", pal.LAMP_OFF), 0.9)
+        self._signal_head(p, facing, 3.2, signal, group)
+
+    def overhead_light(self, post: np.ndarray, head: np.ndarray, facing: float, signal: Signal, group: int) -> None:
+        """A mast at ``post`` with an arm over the lane to a signal head at ``head`` (lit face at 5.0 m): in
+        the camera's view from 10 m before the line on, where the kerbside head is already out at the side."""
+        arm = head - post
+        length = float(np.hypot(*arm))
+        self.box(post[0], post[1], facing, 0.22, 0.22, 0.0, 6.0, pal.colour("sign_post"), 0.5)
+        mid = post + arm / 2
+        self.box(mid[0], mid[1], float(np.arctan2(arm[1], arm[0])), length, 0.14, 5.75, 5.95, pal.colour("sign_post"), 0.5)
+        self._signal_head(head, facing, 5.0, signal, group)
+
+    def _signal_head(self, p: np.ndarray, facing: float, z_face: float, signal: Signal, group: int) -> None:
+        self.box(p[0], p[1], facing, 0.35, 0.7, z_face - 0.3, z_face + LAMP_FACE + 0.3, pal.colour("light_housing"), 0.3)
+        q = p + 0.19 * unit(facing)
+        i = self.box(q[0], q[1], facing, 0.04, LAMP_FACE, z_face, z_face + LAMP_FACE, pal.colour("lamp", pal.LAMP_OFF), 0.9)
         self.lamps.append((i, signal, group))
 
     def roadside(self, line: Polyline, side: float, half: float, s0: float, s1: float, parking: bool,
@@ -453,7 +471,10 @@ def _midblock_crossing(b: _Builder, line: Polyline, fwd: list[Lane], bwd: list[L
         off = nl * LANE_WIDTH * side
         b.strip("marking", line, min(0, off), max(0, off), b.white, s_line - 0.2, s_line + 0.2, step=1.0)
         (p,), (h,) = line.at(s_line - 1.0 * side, side * (half + 0.6))
-        b.traffic_light(p, h + (np.pi if side < 0 else 0.0), signal, 0)
+        facing = h + (np.pi if side < 0 else 0.0)
+        b.traffic_light(p, facing, signal, 0)
+        (head,), _ = line.at(s_line - 1.0 * side, side * 0.5 * nl * LANE_WIDTH)
+        b.overhead_light(p, head, facing, signal, 0)
 
 
 def _speed_limit(rng: np.random.Generator) -> float:
@@ -467,7 +488,7 @@ def build_straight(rng: np.random.Generator) -> Layout:
     nl = 2 if rng.random() < 0.3 else 1
     centre = p0 + np.linspace(0, ROAD_LENGTH, 50)[:, None] * unit(yaw0)
     line, fwd, bwd = _road(b, centre, nl, parking_density=rng.uniform(0.1, 0.6), builtup=rng.uniform(0.3, 0.9))
-    if rng.random() < 0.6:
+    if rng.random() < 0.8:  # version 1: 0.6
         _midblock_crossing(b, line, fwd, bwd, nl, rng.uniform(180, 480))
     b.sources = [ln.id for ln in fwd + bwd]
     return b.build("straight", _speed_limit(rng))
@@ -534,6 +555,7 @@ def _junction(b: _Builder, arms: list[float], control: dict[int, str], signal: S
         if signal is not None:
             b.traffic_light(post, th, signal, a % 2)
             b.traffic_light(c - (E + 1.0) * u + (half + 0.6) * n, th, signal, a % 2)
+            b.overhead_light(post + 0.5 * u, c + (STOP_DIST + 0.5) * u + 0.5 * LANE_WIDTH * n, th, signal, a % 2)
         elif ctl in ("stop", "yield"):
             b.sign(post, th, ctl)
     # Junction surface: the convex hull of the arms' mouths; a missing arm leaves a flat side with a sidewalk.
@@ -599,7 +621,7 @@ def build_crossroads(rng: np.random.Generator) -> Layout:
     b = _Builder(rng)
     th0 = rng.uniform(-np.pi, np.pi)
     arms = [th0 + k * np.pi / 2 for k in range(4)]
-    if rng.random() < 0.6:
+    if rng.random() < 0.75:  # version 1: 0.6
         signal = Signal([rng.uniform(8, 14), rng.uniform(8, 14)], rng.uniform(0, 40))
         control = {a: "light" for a in range(4)}
     else:

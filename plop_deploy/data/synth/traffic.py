@@ -38,6 +38,7 @@ TWO_WHEELER, CAR, TRUCK = (AGENT_CLASSES.index(n) for n in ("two_wheeler", "car"
 PARKED, STOPPED, DYNAMIC = (AGENT_STATES.index(n) for n in ("parked", "stopped", "dynamic"))
 STOPPED_SPEED = 0.5  # m/s, below it a moving vehicle is reported as stopped
 TRUTH_RANGE = 80.0  # m of route ahead that Traffic.ego_truth looks at
+EVENTS = ("lead_brake", "ped_cross")  # Traffic.schedule's kinds
 STOP_CONTROLS = ("none", "light", "stop", "yield", "priority")  # ego_truth's stop_control codes
 LIGHT_STATES = ("none", "green", "yellow", "red")  # ego_truth's light state codes
 
@@ -76,6 +77,11 @@ class Vehicle:
     halted_at: int = -1  # stop id of the stop sign it has stood at
     reserved: int = -1  # connector lane id it holds
     acc: float = 0.0
+    # A braking event (Traffic.events "lead_brake"): brake at brake_decel m/s2 down to brake_speed, hold
+    # until brake_until (simulation time), then drive on.
+    brake_decel: float = 0.0
+    brake_speed: float = 0.0
+    brake_until: float = -1.0
 
     @property
     def state(self) -> int:
@@ -119,6 +125,39 @@ class Pedestrians:
         return Solids(box, self.colour, np.full(n, pal.PEDESTRIAN, np.int64), np.full(n, 0.25))
 
 
+@dataclass
+class Crosser:
+    """A pedestrian who steps off the kerb and walks across the road in front of the ego (an event).
+
+    It walks from ``start`` to ``end`` (world, m) at ``speed`` from time ``t0``; while it is on the
+    carriageway it is a standing obstacle for every lane of ``lane_s`` (lane id -> arc length of the
+    crossing on that lane), as a stop line is.
+    """
+
+    start: np.ndarray
+    end: np.ndarray
+    speed: float
+    t0: float
+    half_road: float  # m from the crossing's middle to either kerb
+    lane_s: dict[int, float]
+    colour: int
+    height: float
+
+    def position(self, t: float) -> np.ndarray | None:
+        length = float(np.hypot(*(self.end - self.start)))
+        walked = (t - self.t0) * self.speed
+        if walked < 0 or walked > length:
+            return None
+        return self.start + (self.end - self.start) * (walked / length)
+
+    def on_road(self, t: float) -> bool:
+        p = self.position(t)
+        if p is None:
+            return False
+        mid = (self.start + self.end) / 2
+        return float(np.hypot(*(p - mid))) <= self.half_road + 0.5
+
+
 class Traffic:
     """All vehicles of one scene. :meth:`step` advances 0.1 s; the ego is ``vehicles[ego_id]``."""
 
@@ -135,6 +174,8 @@ class Traffic:
         self.spacing = float(rng.uniform(30, 90))  # m, mean gap when the scene is populated
         self.command_distance = float(rng.uniform(20, 30))  # m before a junction where the ego's command turns
         self.peds = Pedestrians(layout, rng, float(rng.uniform(0.0, 0.05)))
+        self.events: list[tuple[float, str]] = []  # (simulation time, kind), scheduled by stage_events
+        self.crossers: list[Crosser] = []
 
     # Creation.
     def _new(self, cls: int | None = None) -> Vehicle:
@@ -178,14 +219,15 @@ class Traffic:
     def place_ego(self, frames: int) -> Vehicle:
         """Put the ego on an incoming lane (junction layouts: so it meets the junction during the scene)."""
         rng = self.rng
-        stops = [st for st in self.layout.stops if st.junction is not None]
+        # Junction stop lines, and (generator version 2) the stop lines of signalised mid-block crossings.
+        stops = [st for st in self.layout.stops if st.junction is not None or st.control == "light"]
         ego = self._new(CAR)
         ego.length, ego.width, ego.height = 4.7, 1.9, 1.6
         if stops:
             st = stops[int(rng.integers(len(stops)))]
             lane = self.lanes[st.lane]
             d0 = float(np.clip(rng.uniform(0.1, 0.5) * frames * DT * ego.v0, 8.0, 140.0))
-            s = lane.length - d0
+            s = max(5.0, st.s - d0)
         else:
             lane = self.lanes[self.layout.sources[int(rng.integers(len(self.layout.sources)))]]
             s = float(rng.uniform(80, 200))
@@ -198,6 +240,117 @@ class Traffic:
         self._put(ego, lane.id, s, v)
         self.ego_id = ego.id
         return ego
+
+    # Situations the sensors reveal (generator version 2): staged around the ego, so they are frequent.
+    def stage_signal(self, kind: str) -> str:
+        """Shift the phase of the first light on the ego's route (within 150 m) so that, by ``kind``, its
+        light turns yellow while the ego approaches ("turns_red"), shows red on arrival ("red"), turns green
+        while the ego waits or approaches ("turns_green"), or is left as it is ("as_is"). Returns what was
+        done ("none": no light ahead). Draws from the traffic stream."""
+        e = self.vehicles[self.ego_id]
+        found = None
+        for lane_id, off in self._path(e):
+            for st in self.lanes[lane_id].stops:
+                gap = off + st.s - e.length / 2
+                if st.control == "light" and 0.0 < gap < 150.0:
+                    found = (st, gap)
+                    break
+            if found:
+                break
+        if found is None:
+            return "none"
+        st, gap = found
+        eta = gap / max(e.v, 3.0)  # s until the ego reaches the line at its current speed
+        sig, g = st.signal, st.group
+        green_start = sum(gr + sig.YELLOW + sig.ALL_RED for gr in sig.greens[:g])
+        yellow_start = green_start + sig.greens[g]
+        rng = self.rng
+        if kind == "turns_red":
+            boundary, when = yellow_start, self.t + eta * float(rng.uniform(0.25, 0.95))
+        elif kind == "red":
+            boundary, when = yellow_start + sig.YELLOW, self.t - float(rng.uniform(0.0, 2.0))
+        elif kind == "turns_green":
+            boundary, when = green_start, self.t + eta * float(rng.uniform(0.5, 1.6)) + 1.0
+        else:
+            return kind
+        sig.offset = (boundary - when) % sig.cycle
+        return kind
+
+    def stage_queue(self, count: int) -> int:
+        """Put up to ``count`` cars standing in a queue at the first uncleared stop line ahead of the ego
+        (within 40-150 m), so that the ego meets the back of a queue; returns how many were placed."""
+        e = self.vehicles[self.ego_id]
+        for lane_id, off in self._path(e):
+            lane = self.lanes[lane_id]
+            for st in lane.stops:
+                gap = off + st.s - e.length / 2
+                if 40.0 < gap < 150.0 and lane_id == e.lane:
+                    s = st.s - 1.5
+                    placed = 0
+                    for _ in range(count):
+                        veh = self._new(CAR)
+                        s -= veh.length / 2
+                        if s - veh.length / 2 < e.s + 25.0 or any(abs(w.s - s) < 7.0 for w in self.vehicles.values()
+                                                                   if w.lane == lane_id and not w.parked):
+                            break
+                        self._put(veh, lane_id, s, 0.0)
+                        s -= veh.length / 2 + float(self.rng.uniform(1.5, 3.0))
+                        placed += 1
+                    return placed
+        return 0
+
+    def schedule(self, t: float, kind: str) -> None:
+        """An event at simulation time ``t``: "lead_brake" (the ego's leader within 60 m then brakes hard,
+        stands a while and drives on) or "ped_cross" (a pedestrian crosses the road 18-40 m ahead)."""
+        if kind not in EVENTS:
+            raise ValueError(f"unknown traffic event {kind!r}; known: {EVENTS}")
+        self.events.append((float(t), kind))
+        self.events.sort()
+
+    def _fire(self, kind: str) -> None:
+        rng = self.rng
+        e = self.vehicles[self.ego_id]
+        decel, speed_frac, hold = (float(rng.uniform(*r)) for r in ((2.0, 4.5), (0.0, 0.6), (1.0, 4.0)))
+        if kind == "lead_brake":
+            truth = self.ego_truth(60.0)
+            lead = self.vehicles.get(int(truth["lead_id"]))
+            if lead is not None and not lead.parked and lead.v > 2.0:
+                lead.brake_decel, lead.brake_speed = decel, lead.v * speed_frac
+                lead.brake_until = self.t + lead.v * (1.0 - speed_frac) / decel + hold
+            return
+        lane = self.lanes[e.lane]
+        s_c = e.s + float(rng.uniform(18.0, 40.0))
+        if s_c > lane.length - 2.0 or lane.junction is not None:
+            return
+        x, y, h = lane.pose(s_c)
+        centre = np.array([x, y])
+        left = np.array([-np.sin(h), np.cos(h)])
+        # The carriageway: this lane and any lane whose centre line passes within 8 m of the crossing point.
+        lane_s, offsets = {}, [0.0]
+        for other in self.lanes:
+            d = np.hypot(other.line.pts[:, 0] - x, other.line.pts[:, 1] - y)
+            k = int(np.argmin(d))
+            if d[k] < 8.0:
+                lane_s[other.id] = float(other.line.s[k])
+                offsets.append(float(np.dot(other.line.pts[k] - centre, left)))
+        lo, hi = min(offsets) - 3.0, max(offsets) + 3.0
+        side = float(rng.choice([-1.0, 1.0]))
+        a, b = centre + (lo if side < 0 else hi) * left, centre + (hi if side < 0 else lo) * left
+        self.crossers.append(Crosser(a, b, float(rng.uniform(1.1, 1.7)), self.t, (hi - lo) / 2 - 1.5, lane_s,
+                                     pal.colour("pedestrian", int(rng.integers(pal.variants("pedestrian")))),
+                                     float(rng.uniform(1.6, 1.9))))
+
+    def crosser_solids(self) -> Solids:
+        boxes, colours = [], []
+        for c in self.crossers:
+            p = c.position(self.t)
+            if p is not None:
+                h = float(np.arctan2(*(c.end - c.start)[::-1]))
+                boxes.append([p[0], p[1], h, 0.45, 0.6, 0.0, c.height])
+                colours.append(c.colour)
+        box = np.asarray(boxes, np.float64).reshape(-1, 7)
+        return Solids(box, np.asarray(colours, np.int64), np.full(len(box), pal.PEDESTRIAN, np.int64),
+                      np.full(len(box), 0.25))
 
     def _remove(self, vid: int) -> None:
         veh = self.vehicles.pop(vid)
@@ -309,6 +462,16 @@ class Traffic:
                 break
             if stop_gap < np.inf or off > LOOKAHEAD:
                 break
+        # A pedestrian on the carriageway ahead: a standing obstacle 2 m before its crossing.
+        for c in self.crossers:
+            if not c.on_road(self.t):
+                continue
+            for lane_id, off in path:
+                if lane_id in c.lane_s:
+                    gap = off + c.lane_s[lane_id] - 2.0 - veh.length / 2
+                    if gap > -0.5:
+                        stop_gap = min(stop_gap, gap + 1.5)
+                    break
         # Bend speed cap seen from here with comfortable braking.
         cap = veh.v0
         for lane_id, off in path:
@@ -327,10 +490,16 @@ class Traffic:
             if gap < np.inf:
                 s_star = veh.s0 + max(0.0, v * veh.T + v * (v - vl) / root)
                 inter = max(inter, (s_star / max(gap, 0.2)) ** 2)
-        return float(np.clip(veh.a * (free - inter), -9.0, veh.a))
+        acc = float(np.clip(veh.a * (free - inter), -9.0, veh.a))
+        if self.t < veh.brake_until:  # a braking event: down to brake_speed, held there until it ends
+            acc = min(acc, -veh.brake_decel if v > veh.brake_speed + 0.1 else (veh.brake_speed - v) / DT)
+        return acc
 
     def step(self) -> None:
-        """Advance every vehicle, pedestrian and light by DT."""
+        """Advance every vehicle, pedestrian and light by DT (firing the events now due first)."""
+        while self.events and self.events[0][0] <= self.t + 1e-9:
+            self._fire(self.events.pop(0)[1])
+        self.crossers = [c for c in self.crossers if c.position(self.t) is not None or self.t < c.t0]
         occupancy: dict[int, list[Vehicle]] = {}
         for w in self.vehicles.values():
             if not w.parked:
@@ -434,7 +603,17 @@ class Traffic:
                 pos, w = min(ahead, key=lambda t: t[0])
                 lead_id, lead_gap, lead_v, lead_a = w.id, pos - (e.length + w.length) / 2, w.v, w.acc
                 break
+        ped_gap = np.inf
+        for c in self.crossers:
+            if c.on_road(self.t):
+                for lane_id, off in path:
+                    if lane_id in c.lane_s:
+                        gap = off + c.lane_s[lane_id] - e.length / 2
+                        if gap > -1.0:
+                            ped_gap = min(ped_gap, gap)
+                        break
         return {"speed": e.v, "accel": e.acc, "stop_control": stop_code, "stop_light": stop_state, "stop_gap": stop_gap,
+                "ped_gap": ped_gap,
                 "light_state": light_state, "light_gap": light_gap, "lead_id": lead_id, "lead_gap": lead_gap,
                 "lead_speed": lead_v, "lead_accel": lead_a}
 
