@@ -31,8 +31,9 @@ $(BIN)/python:
 # The editable install builds the tick's compiled loops into runtime/plop_runtime/ once, so a changed C
 # source or build script must reinstall too (else the tests run the previous binary). The old binary
 # goes first: the extension is optional, and a build that fails must leave none rather than a stale one.
-$(VENV)/.installed: $(BIN)/python pyproject.toml runtime/pyproject.toml runtime/setup.py runtime/plop_runtime/_tick.c
-	rm -f runtime/plop_runtime/_tick.*.so
+$(VENV)/.installed: $(BIN)/python pyproject.toml runtime/pyproject.toml runtime/setup.py runtime/plop_runtime/_tick.c \
+		runtime/plop_runtime/tools/_clock.c
+	rm -f runtime/plop_runtime/_tick.*.so runtime/plop_runtime/tools/_clock.*.so
 	$(BIN)/pip install -e ./runtime -e '.[dev]'
 	touch $@
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import pytest
@@ -71,10 +72,17 @@ def test_case_has_windows_kernels_roofline_and_load(case_result):
         assert d["fps_min"] <= d["fps"] <= d["fps_max"] and d["count"] >= 3
     e2e = r["end_to_end"]
     assert e2e["preprocess_ms"] > 0 and e2e["postprocess_ms"] > 0 and 0 < e2e["engine_share"] < 1
+    # Every millisecond of the tick is accounted for: the parts add up to the mean tick (issue 23).
+    assert sum(e2e[k] for k in bench.TICK_PARTS) == pytest.approx(e2e["tick_ms"], rel=1e-9)
+    assert e2e["tick_ms"] == pytest.approx(e2e["mean_ms"], rel=1e-6)
+    assert e2e["checks_ms"] > 0 and e2e["outside_ms"] > 0 and 0.999 < sum(
+        e2e[k.replace("_ms", "_share")] for k in bench.TICK_PARTS) < 1.001
     assert isinstance(r["e2e_above_engine"], bool)
     assert r["kernels"]["engine"] == "onnxruntime" and r["kernels"]["conv_layers"] > 0
     roof = r["roofline"]
     assert roof["kind"].endswith("fp32") and roof["clock_ghz"] > 0 and roof["clock_source"]
+    if r["clock"] is not None:  # the clock probe was built: the roofline reads the measured clock
+        assert roof["clock_source"].startswith("measured") and roof["clock_ghz"] == r["clock"]["ghz"] > 0
     assert r["macs"] > 0 and 0 < roof["fraction"] < 1 and roof["gmacs"] > 0
     assert len(r["load_average"]["before"]) == 3
 
@@ -87,7 +95,8 @@ def test_table_shows_spread_kernel_roofline_and_warnings(case_result):
               "settings": {"cores": None, "threads": 1, "warmup": 0.1, "duration": 0.6, "repeats": 3},
               "results": [r], "versions": {}}
     text = bench.format_table(report)
-    for column in ("e2e spread", "kernel", "roofline", "pre ms", "post ms", "x pt2e", "load"):
+    for column in ("e2e spread", "kernel", "roofline", "pre + engine + checks + post + other", "clock GHz", "x pt2e",
+                   "load"):
         assert column in text
     assert "WARNING float fall-back: 3/3 convs" in text and "warning: " in text
     md = bench.format_markdown(report)
@@ -129,3 +138,20 @@ def test_max_isa_refuses_once_an_engine_is_loaded(monkeypatch, capsys):
     assert bench_cli.main(["b", "--max-isa", "avx512_core_vnni"]) == 2
     err = capsys.readouterr().err
     assert "--max-isa must be set before openvino" in err and "run plop-bench in a fresh process" in err
+
+
+def test_clock_probe_counts_its_adds_and_reports_each_core():
+    """The roofline's clock (issue 23): a chain of dependent adds on every benchmark core at once."""
+    from plop_runtime.tools import sysinfo
+
+    try:
+        from plop_runtime.tools import _clock
+    except ImportError:
+        pytest.skip("the clock probe was not built (no C compiler)")
+    assert _clock.spin(1000) == 1000 * sysinfo.SPIN_ADDS_PER_ROUND  # the chain ran, every add of it
+    with pytest.raises(ValueError, match="rounds must be >= 1"):
+        _clock.spin(0)
+    core = sorted(os.sched_getaffinity(0))[0]
+    measured = sysinfo.measured_clock_ghz([core], seconds=0.01, repeats=1)
+    assert set(measured) == {"ghz", "per_core", "method"} and list(measured["per_core"]) == [core]
+    assert measured["ghz"] == measured["per_core"][core] > 0 and "dependent-add" in measured["method"]

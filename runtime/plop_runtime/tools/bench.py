@@ -49,7 +49,8 @@ import numpy as np
 
 from .. import tick_loops
 from ..errors import ConfigError, PlopError
-from .sysinfo import cpu_clock_ghz, cpu_info, library_versions, load_average, memory_total_gib
+from .sysinfo import (cpu_clock_ghz, cpu_info, library_versions, load_average, measured_clock_ghz,
+                      memory_total_gib)
 
 TORCH_ENGINES = ("torch-eager", "torch-compile-bf16", "torch-pt2e-int8")
 TORCH_PRECISIONS = {"torch-eager": "fp32", "torch-compile-bf16": "bf16-autocast", "torch-pt2e-int8": "int8-pt2e"}
@@ -281,8 +282,9 @@ def measure_case(case: dict[str, Any]) -> dict[str, Any]:
         split["preprocess_ms"].append(h.preprocess_ms)
         split["engine_ms"].append(h.engine_ms)
         split["postprocess_ms"].append(h.postprocess_ms)
+        split["step_ms"].append(h.total_ms)
 
-    split: dict[str, list[float]] = {"preprocess_ms": [], "engine_ms": [], "postprocess_ms": []}
+    split: dict[str, list[float]] = {"preprocess_ms": [], "engine_ms": [], "postprocess_ms": [], "step_ms": []}
     feeds = _feeds_for(bundle, frames) if case["engine_only"] else []
     runner = predictor.runner
 
@@ -311,12 +313,8 @@ def measure_case(case: dict[str, Any]) -> dict[str, Any]:
             eng_windows.append({"fps": len(times) / elapsed})
 
     if case["end_to_end"]:
-        parts = {k: float(np.mean(v)) for k, v in split.items()}
-        total = float(np.mean(e2e_times)) * 1e3
-        result["end_to_end"] = {**_windows(e2e_windows), **latency_stats(e2e_times), **parts,
-                                "preprocess_share": parts["preprocess_ms"] / total,
-                                "postprocess_share": parts["postprocess_ms"] / total,
-                                "engine_share": parts["engine_ms"] / total}
+        result["end_to_end"] = {**_windows(e2e_windows), **latency_stats(e2e_times),
+                                **tick_parts(split, float(np.mean(e2e_times)) * 1e3)}
     if case["engine_only"]:
         result["engine_only"] = {**_windows(eng_windows), **latency_stats(eng_times)}
     if "end_to_end" in result and "engine_only" in result:
@@ -329,16 +327,38 @@ def measure_case(case: dict[str, Any]) -> dict[str, Any]:
     except PlopError as exc:
         result["kernels"] = {"error": str(exc)}
     predictor.close()
+    # The clock the case's cores run at when all are busy, right after its windows (the roofline's clock).
+    result["clock"] = measured_clock_ghz(case.get("cores") or None)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     result["load_average"] = {"before": load_before, "after": load_average()}
     _add_roofline(result)
     return result
 
 
+# Where a tick's time goes, in order; they add up to the mean tick (tick_parts).
+TICK_PARTS = ("preprocess_ms", "engine_ms", "checks_ms", "postprocess_ms", "outside_ms")
+
+
+def tick_parts(split: dict[str, list[float]], tick_ms: float) -> dict[str, float]:
+    """Every millisecond of the mean tick ``tick_ms`` (timed around ``Predictor.step``), from the health
+    reports' timestamps of the same ticks: preprocessing (frame in to feeds), the engine call inside the
+    tick, the runner's checks of feeds and outputs around it, post-processing (decoding, ranking,
+    sampling, output checks), and what lies outside ``step``'s own clock (the health report and the
+    Prediction built, the call). The five add up to ``tick_ms``; each also as a share."""
+    mean = {k: float(np.mean(v)) for k, v in split.items()}
+    parts = {"preprocess_ms": mean["preprocess_ms"], "engine_ms": mean["engine_ms"],
+             "checks_ms": mean["step_ms"] - mean["preprocess_ms"] - mean["engine_ms"] - mean["postprocess_ms"],
+             "postprocess_ms": mean["postprocess_ms"], "outside_ms": tick_ms - mean["step_ms"]}
+    return {**parts, "tick_ms": tick_ms, **{k.replace("_ms", "_share"): v / tick_ms for k, v in parts.items()}}
+
+
 def _add_roofline(result: dict[str, Any]) -> None:
     """result["roofline"]: engine-only p50 against this CPU's peak for the kernels that ran."""
     cpu = cpu_info()
     clock, clock_source = cpu_clock_ghz()
+    measured = result.get("clock")
+    if measured:  # the real clock of the case's cores under load, else the nominal one (stated)
+        clock, clock_source = measured["ghz"], "measured: " + measured["method"]
     kernels = result.get("kernels") if isinstance(result.get("kernels"), dict) else None
     engine = result.get("engine_ran", result["engine"])
     kind, basis = kernel_kind(engine, kernels if kernels and "error" not in kernels else None, cpu["flags"])
@@ -439,8 +459,8 @@ def _engine_label(r: dict[str, Any]) -> str:
 
 def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     head = ["bundle", "engine", "thr", "e2e FPS", "e2e spread", "p50 ms", "p99 ms", "engine FPS", "eng spread",
-            "pre ms", "post ms", "x eager", "x compile", "x pt2e", "kernel", "roofline", "compile s", "1st ms",
-            "RSS MB", "load", "notes"]
+            "tick ms = pre + engine + checks + post + other", "x eager", "x compile", "x pt2e", "kernel", "roofline",
+            "clock GHz", "compile s", "1st ms", "RSS MB", "load", "notes"]
     from .engine_kernels import main_primitive
 
     rows = []
@@ -462,15 +482,23 @@ def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
             notes.append("still recompiling after warm-up")
         load = r.get("load_average", {}).get("before")
         rows.append([_label(r), _engine_label(r), str(r["threads"]), f(e2e, "fps"), spread(e2e), f(e2e, "p50_ms"),
-                     f(e2e, "p99_ms"), f(eng, "fps"), spread(eng), f(e2e, "preprocess_ms", "{:.2f}"),
-                     f(e2e, "postprocess_ms", "{:.2f}"),
+                     f(e2e, "p99_ms"), f(eng, "fps"), spread(eng), _tick_text(e2e),
                      f(e2e or eng, "x_torch_eager", "{:.2f}"), f(e2e or eng, "x_torch_compile_bf16", "{:.2f}"),
                      f(e2e or eng, "x_torch_pt2e_int8", "{:.2f}"),
                      main_primitive(k) if k and "error" not in k else "-",
                      (f"{100 * roof['fraction']:.1f} % {roof['kind']}" if roof.get("fraction") is not None else "-"),
+                     (f"{roof['clock_ghz']:.2f}" + ("" if roof.get("clock_source", "").startswith("measured") else " nominal")
+                      if roof.get("clock_ghz") else "-"),
                      f(r, "compile_s"), f"{1e3 * r['first_inference_s']:.0f}", f"{r['peak_rss_mb']:.0f}",
                      f"{load[0]:.1f}" if load else "-", "; ".join(notes)])
     return head, rows
+
+
+def _tick_text(e2e: dict[str, Any]) -> str:
+    """The tick and its parts (:data:`TICK_PARTS`), e.g. "13.21 = 4.02 + 5.90 + 0.11 + 0.42 + 0.06"."""
+    if e2e.get("tick_ms") is None:
+        return "-"
+    return f"{e2e['tick_ms']:.2f} = " + " + ".join(f"{e2e[k]:.2f}" for k in TICK_PARTS)
 
 
 def isa_cap_note(cpu: dict[str, Any]) -> str | None:

@@ -102,6 +102,56 @@ def load_average() -> list[float] | None:
         return None
 
 
+SPIN_ADDS_PER_ROUND = 16  # tools/_clock.c: dependent adds per spin round (one cycle each)
+
+
+def measured_clock_ghz(cores: list[int] | tuple[int, ...] | None = None, seconds: float = 0.05,
+                       repeats: int = 3) -> dict | None:
+    """The clock each of ``cores`` (default: the usable ones) runs at while all of them are loaded: every
+    core runs the dependent-add chain of ``tools/_clock.c`` at once (one thread pinned to each), for about
+    ``seconds``, ``repeats`` times; per core the best repeat (the least disturbed). Returns {"ghz": the
+    lowest core's clock (what a kernel spread over them all is held to), "per_core": {core: GHz},
+    "method"} or None where the probe was not built (no C compiler, not x86-64)."""
+    try:
+        from . import _clock
+    except ImportError:
+        return None
+    import threading
+    import time
+
+    usable = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+    cores = list(usable if cores is None else cores)
+    try:
+        _clock.spin(1)
+    except NotImplementedError:
+        return None
+    # Calibrate the rounds to about `seconds` at a guessed 3 GHz, then measure.
+    rounds = max(1000, int(seconds * 3e9 / SPIN_ADDS_PER_ROUND))
+    best: dict[int, float] = {}
+
+    def probe(core: int, out: dict[int, float], barrier: threading.Barrier) -> None:
+        if hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, {core})  # this thread only (Linux: pid 0 is the calling thread)
+        barrier.wait()
+        t0 = time.perf_counter()
+        _clock.spin(rounds)
+        out[core] = rounds * SPIN_ADDS_PER_ROUND / (time.perf_counter() - t0) / 1e9
+
+    for _ in range(repeats):
+        got: dict[int, float] = {}
+        barrier = threading.Barrier(len(cores))
+        threads = [threading.Thread(target=probe, args=(c, got, barrier)) for c in cores]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        for c, ghz in got.items():
+            best[c] = max(best.get(c, 0.0), ghz)
+    return {"ghz": round(min(best.values()), 3), "per_core": {c: round(g, 3) for c, g in sorted(best.items())},
+            "method": f"dependent-add chain on every core at once ({SPIN_ADDS_PER_ROUND} adds a round, one per cycle), "
+                      f"best of {repeats} x {seconds:g} s"}
+
+
 def cpu_clock_ghz() -> tuple[float, str]:
     """(clock in GHz, where it came from) for roofline figures.
 
