@@ -218,6 +218,11 @@ class MixtureHead(nn.Module):
         # `coef_scale` m at the horizon.
         gain = poly.coef_gain(d, cfg.horizon * cfg.dt, cfg.coef_scale)  # (D,) float64
         self.register_buffer("coef_gain", torch.from_numpy(gain).float(), persistent=False)
+        # config.prior_mode: mode 0 departs from the motion prior by nothing.
+        departs = torch.ones(k, 1, 1)
+        if cfg.prior_mode:
+            departs[0] = 0.0
+        self.register_buffer("departs", departs, persistent=False)
 
     @property
     def logit_rows(self) -> slice:
@@ -235,7 +240,7 @@ class MixtureHead(nn.Module):
         lead = raw.shape[:-1]
         k, d, t = self.k, self.d, self.t
         coef_raw, sigma_raw, logits = torch.split(raw, [k * 2 * d, k * 2 * t, k], dim=-1)
-        coef = coef_raw.unflatten(-1, (k, 2, d)) * self.coef_gain  # (..., K, 2, D)
+        coef = coef_raw.unflatten(-1, (k, 2, d)) * self.coef_gain * self.departs  # (..., K, 2, D)
         sigma = F.softplus(sigma_raw.unflatten(-1, (k, 2, t))) + self.sigma_min  # (..., K, 2, T)
         del lead
         return coef, sigma, logits

@@ -99,6 +99,10 @@ class PLOPConfig:
     # acceleration. Measured on the main job's data: CA with w = 2 is 0.42x the CV baseline's ADE
     # for the ego vehicle, 0.38x for neighbours (test split); see README, accuracy.
     accel_prior_steps: int = 0
+    # The prior as a mode of its own: mode 0 of every head has no departure (its mean is the motion prior
+    # exactly; its sigmas and weight are learned), so the mixture always holds the physics baseline and the
+    # weights can follow it where it is right (issue 24). False: every mode learns a departure.
+    prior_mode: bool = False
     # Loss.
     alpha_y: float = 3.0
     seg_weight: float = 1.0
@@ -139,6 +143,7 @@ class PLOPConfig:
              f"shorter past track), got {self.accel_prior_steps}")
         need(self.accel_prior_steps == 0 or self.degree >= 2,
              "accel_prior_steps needs a polynomial degree >= 2 (accel_prior_steps=0: the constant-velocity prior)")
+        need(isinstance(self.prior_mode, bool), f"prior_mode must be true or false, got {self.prior_mode!r}")
         need(self.gap_fill in ("linear", "hold"), f"gap_fill must be 'linear' or 'hold', got {self.gap_fill!r}")
         need(self.image_resize in ("area", "linear"), f"image_resize must be 'area' or 'linear', got {self.image_resize!r}")
         need(all(w >= 1 for w in self.image_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")

@@ -192,6 +192,27 @@ def test_acceleration_prior_makes_zero_heads_constant_acceleration() -> None:
         PLOPConfig.preset("tiny").replace(accel_prior_steps=5)
 
 
+def test_prior_mode_is_the_motion_prior_exactly() -> None:
+    """config.prior_mode: mode 0 of every head is the motion prior whatever the heads' weights; the other
+    modes depart from it, and its sigmas and weight are still the network's."""
+    cfg = PLOPConfig.preset("tiny").replace(prior_mode=True)
+    torch.manual_seed(0)
+    model = PLOP(cfg).eval()
+    x = model.example_inputs(3, 4, seed=2)
+    with torch.no_grad():
+        out = model(**x)
+        prior_ego = model.motion_prior(x["ego_past"])  # (B, 2, D)
+        tracks = torch.where(x["nbr_mask"][:, :, None, None] > 0.5, x["nbr_past"], torch.zeros_like(x["nbr_past"]))
+        prior_nbr = model.motion_prior(tracks)  # (B, N, 2, D)
+    torch.testing.assert_close(out["ego_coef"][:, 0], prior_ego)
+    torch.testing.assert_close(out["nbr_coef"][:, :, 0], prior_nbr)
+    assert (out["ego_coef"][:, 1:] - prior_ego[:, None]).abs().amax() > 1e-3  # the others depart
+    assert out["ego_pi"][:, 0].std() > 0 and out["ego_sigma"][:, 0].std() > 0
+    assert not PLOPConfig.preset("tiny").prior_mode  # old configs (no field) keep every mode learned
+    with pytest.raises(ConfigError, match="prior_mode must be true or false"):
+        PLOPConfig.preset("tiny").replace(prior_mode=1)
+
+
 def test_only_the_image_path_sees_the_image(model: PLOP) -> None:
     """PLOP.image_path (what channel pruning narrows and its fine-tuning trains) is exactly what the image
     reaches: another image changes the ego and segmentation outputs, not the neighbours'."""

@@ -70,6 +70,29 @@ def test_runtime_predictions_score_like_the_model(job):
     assert abs(r_ade - t_ade) <= 1e-3 * max(1.0, t_ade), (r_ade, t_ade)
 
 
+def test_eval_reports_strata_and_input_ablations(job):
+    report_path = job["work"] / "eval_ablate.json"
+    plot = job["work"] / "eval.png"
+    proc = run("plop-eval", "--checkpoint", str(job["ckpt"]), "--data", str(job["data"]), "--split", "test",
+               "--json", str(report_path), "--plot", str(plot), "--ablate", "camera,bev,neighbours", "--no-progress")
+    report = json.loads(report_path.read_text())
+    ego = report["metrics"]["ego"]
+    assert {"ca_miss", "ca_right"} & set(ego["by_stratum"]) and set(ego["by_stratum"]) <= {
+        "light", "lead_braking", "starting", "stopped", "turning", "free", "ca_miss", "ca_right"}
+    for stratum in ego["by_stratum"].values():  # the model beside both physics baselines in every stratum
+        assert set(stratum) == {"model", "cv", "ca"}
+    assert sum(s["model"]["count"] for k, s in ego["by_stratum"].items() if k in ("ca_miss", "ca_right")) == \
+        ego["model"]["count"]
+    changes = report["ablations"]["changes"]
+    assert set(changes) == {"camera", "bev", "neighbours"} and "all" in changes["camera"]["ego"]
+    assert changes["neighbours"]["ego"]["all"]["confADE"] == 0.0  # the ego heads never read the neighbour tracks
+    assert "Ego: change without each input" in proc.stdout and "Ego by situation" in proc.stdout
+    assert (job["work"] / "eval_strata.png").is_file() and plot.is_file()
+    bad = subprocess.run([str(BIN / "plop-eval"), "--checkpoint", str(job["ckpt"]), "--data", str(job["data"]),
+                          "--ablate", "lidar"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "unknown input" in bad.stderr + bad.stdout
+
+
 def test_bench_report_has_every_field(job):
     out = job["work"] / "bench.json"
     md = job["work"] / "bench.md"
