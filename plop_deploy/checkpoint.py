@@ -24,13 +24,14 @@ import tempfile
 import warnings
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import (CheckpointCorruptError, CheckpointError, CheckpointFormatError, ConfigError,
-                                 ConfigMismatchError, UnsafeCheckpointError)
+from plop_runtime.errors import (CheckpointCorruptError, CheckpointError, CheckpointFileError, CheckpointFormatError,
+                                 ConfigError, ConfigMismatchError, UnsafeCheckpointError)
+from plop_runtime.files import open_regular
 
 from .model import PLOP
 
@@ -90,15 +91,18 @@ def save_checkpoint(path: str | Path, model: PLOP, *, step: int, epoch: int, met
     return path
 
 
-def _pickle_bytes(path: Path) -> bytes:
-    if zipfile.is_zipfile(path):
-        with zipfile.ZipFile(path) as z:
+def _pickle_bytes(f: BinaryIO) -> bytes:
+    f.seek(0)
+    if zipfile.is_zipfile(f):
+        f.seek(0)
+        with zipfile.ZipFile(f) as z:
             names = [n for n in z.namelist() if n.endswith("data.pkl")]
             return z.read(names[0]) if names else b""
-    return path.read_bytes()
+    f.seek(0)
+    return f.read()
 
 
-def _needs_code(path: Path) -> bool:
+def _needs_code(f: BinaryIO) -> bool:
     """True when the file's pickle imports anything torch's weights-only loader does not allow.
 
     The pickle is only disassembled (pickletools), never executed. STACK_GLOBAL whose operands
@@ -109,7 +113,7 @@ def _needs_code(path: Path) -> bool:
     allowed = set(wou._get_allowed_globals()) | set(wou._get_user_allowed_globals())
     strings: list[str] = []
     try:
-        for op, arg, _ in pickletools.genops(_pickle_bytes(path)):
+        for op, arg, _ in pickletools.genops(_pickle_bytes(f)):
             if op.name == "GLOBAL":
                 if str(arg).replace(" ", ".", 1) not in allowed:
                     return True
@@ -126,14 +130,20 @@ def _needs_code(path: Path) -> bool:
 
 
 def _read(path: Path) -> dict[str, Any]:
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         raise CheckpointError(f"checkpoint {path} not found; pass the .pt file plop-train wrote")
+    # Opened without blocking and checked to be a regular file first (a FIFO would block torch.load).
+    with open_regular(path, "checkpoint", CheckpointFileError, CheckpointError) as f:
+        return _parse(path, f)
+
+
+def _parse(path: Path, f: BinaryIO) -> dict[str, Any]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch warns about pickle protocols of foreign files
-            data = torch.load(path, map_location="cpu", weights_only=True)
+            data = torch.load(f, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "GLOBAL" in str(exc) or _needs_code(path):
+        if "GLOBAL" in str(exc) or _needs_code(f):
             raise UnsafeCheckpointError(
                 f"checkpoint {path} holds objects that need code execution to load; refused (only "
                 f"tensors and plain containers are loaded). Detail: {str(exc).strip().splitlines()[-3:]}") from None

@@ -20,7 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from plop_runtime.errors import CheckpointError, DataError
+from plop_runtime.errors import CheckpointError, CheckpointFileError, DataError
+from plop_runtime.files import read_regular
 
 from .channel_prune import prune_channels
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -94,7 +95,8 @@ def compress(checkpoint: str | Path, out: str | Path, *, data: str | Path, ratio
         run["refit_weights"] = "val"
     if len(val_set):
         accuracy["fine_tuned"] = _accuracy(student, val_set, batch, progress)
-    record = {"source": {"name": path.name, "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+    record = {"source": {"name": path.name, "sha256": hashlib.sha256(read_regular(path, "checkpoint", CheckpointFileError,
+                                                                             CheckpointError)).hexdigest(),
                          "config": teacher.config.name, "step": meta.get("step")},
               "prune": report.to_dict(), "fine_tune": {**ft.to_dict(), **run, "distill": distill},
               "accuracy": accuracy, "seconds": round(time.perf_counter() - started, 1)}

@@ -35,8 +35,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import DataError, InputError
-from plop_runtime.samples import check_sample_config, config_sample_key
+from plop_runtime.errors import DataError, DataFileError, InputError
+from plop_runtime.files import read_regular
+from plop_runtime.samples import check_sample_config, config_sample_key, read_json
 
 from .checkpoint import load_checkpoint
 from .data.dataset import collate, model_inputs
@@ -145,8 +146,8 @@ _TRUTH_FIELDS = ("ego_past", "ego_future", "ego_future_mask", "nbr_past", "nbr_m
 def _scene_names(data_dir: Path, split: str) -> list[str]:
     meta_path = data_dir / "dataset.json"
     try:
-        return list(json.loads(meta_path.read_text())["splits"][split])
-    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        return list(read_json(meta_path, "dataset.json")["splits"][split])
+    except (KeyError, TypeError) as exc:
         raise DataError(f"{meta_path}: cannot read the scene list of split {split!r} ({exc}); "
                         "rebuild with `plop-data build`") from None
 
@@ -200,11 +201,11 @@ def evaluate_predictions(predictions_json: str | Path, data_dir: str | Path, spl
     included, as failures). reliability_plot: write the reliability diagram of the weights there.
     """
     path = Path(predictions_json)
+    if not path.exists() and not path.is_symlink():
+        raise DataError(f"predictions file {path} not found")
     try:
-        entries = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(f"predictions file {path} not found") from None
-    except json.JSONDecodeError as exc:
+        entries = json.loads(read_regular(path, "predictions file", DataFileError, DataError))
+    except (ValueError, RecursionError) as exc:
         raise DataError(f"predictions file {path} is not valid JSON: {exc}") from None
     if isinstance(entries, dict) and entries.get("format") == "plop-predictions":
         entries = entries.get("predictions")  # the plop-predict wrapper: bundle, engine, then the entries

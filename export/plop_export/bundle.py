@@ -36,7 +36,10 @@ import onnx
 
 from plop_runtime import signing, spec
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import ExportError
+from plop_runtime.errors import BundleFileError, ExportError
+from plop_runtime.files import fsync_dir as _fsync_dir
+from plop_runtime.files import open_regular
+from plop_runtime.release import RELEASE_KEY
 
 from .onnx_export import save_model
 
@@ -45,8 +48,9 @@ MANIFEST_NAME = "plop.json"
 
 
 def sha256_file(path: str | Path) -> str:
+    """sha256 of a regular file (opened without blocking: plop_runtime.files), read in 1 MiB blocks."""
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with open_regular(path, "file to hash", BundleFileError, ExportError) as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
@@ -106,8 +110,9 @@ def json_clean(value: Any) -> Any:
 
 
 def embedded_manifest(manifest: dict[str, Any]) -> dict[str, Any]:
-    """The manifest as embedded in the ONNX: without files.model.sha256 / bytes."""
+    """The manifest as embedded in the ONNX: without files.model.sha256 / bytes, nor the release (set at signing)."""
     out = copy.deepcopy(manifest)
+    out.pop(RELEASE_KEY, None)
     model = out.get("files", {}).get("model")
     if isinstance(model, dict):
         model.pop("sha256", None)
@@ -117,7 +122,7 @@ def embedded_manifest(manifest: dict[str, Any]) -> dict[str, Any]:
 
 def write_bundle(out: str | Path, onnx_path: str | Path, manifest: dict[str, Any], *,
                  sign_key: Any = None, external_data: bool | None = None,
-                 extra_files: dict[str, str | Path] | None = None) -> Path:
+                 extra_files: dict[str, str | Path] | None = None, release: Any = None) -> Path:
     """Write ``out``/model.onnx (with the manifest embedded) and ``out``/plop.json, atomically.
 
     ``manifest`` comes from :func:`build_manifest`; its ``files`` entry is filled in here.
@@ -125,8 +130,13 @@ def write_bundle(out: str | Path, onnx_path: str | Path, manifest: dict[str, Any
     external_data: None stores the tensors beside the graph only above protobuf's 2 GiB limit;
     True forces it (``model.onnx.data``), False forbids it. extra_files: more files to ship, keyed
     by their ``files`` entry (a TensorRT plan: ``{"tensorrt_plan": path}``), copied in under their
-    own name and hashed like model.onnx. Returns the bundle folder.
+    own name and hashed like model.onnx. release: a :class:`plop_runtime.release.Release` (version,
+    expiry) written into plop.json's ``release`` (signed bundles only: unsigned, it would prove
+    nothing). Returns the bundle folder.
     """
+    if release is not None and sign_key is None:
+        raise ExportError("a release version / expiry was given without a signing key; they only mean something "
+                          "inside a signed plop.json (add --sign KEY)")
     if sign_key is not None:
         sign_key = signing.load_private_key(sign_key)  # a bad key fails before anything is written
     out = Path(out).absolute()
@@ -161,6 +171,8 @@ def write_bundle(out: str | Path, onnx_path: str | Path, manifest: dict[str, Any
             if not path.is_file():
                 raise ExportError(f"bundle file {entry['path']} was not written")
             entry.update(sha256=sha256_file(path), bytes=path.stat().st_size)
+        if release is not None:
+            manifest[RELEASE_KEY] = release.to_manifest()
         text = json.dumps(manifest, indent=2, sort_keys=False, allow_nan=False) + "\n"
         _write_text(tmp / MANIFEST_NAME, text)
         if sign_key is not None:
@@ -187,17 +199,6 @@ def _write_text(path: Path, text: str) -> None:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _exchange(a: Path, b: Path) -> bool:

@@ -10,6 +10,7 @@ import warnings
 from plop_runtime.engines.tensorrt import PRECISIONS as TENSORRT_PRECISIONS
 from plop_runtime.errors import PlopError
 from plop_runtime.spec import OUTPUT_NAMES
+from plop_runtime.tools.keys_cli import add_release_arguments, release_from_args
 
 from .onnx_export import DEFAULT_OPSET, EXPORTERS
 from .quantize import ACTIVATION_TYPES, CALIB_METHODS, HEAD_POLICIES
@@ -58,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tensorrt-precision", choices=TENSORRT_PRECISIONS, default=None,
                    help="precision of the TensorRT plan (default: the bundle's own, fp32 or int8)")
     p.add_argument("--sign", metavar="KEY", help="Ed25519 private key (PEM, from plop-keys generate) to sign the "
-                                            "bundle with (writes plop.sig)")
+                                            "bundle with (writes plop.sig and the release version / expiry below)")
+    add_release_arguments(p)
     talk = p.add_mutually_exclusive_group()
     talk.add_argument("--quiet", action="store_true", help="warnings and errors only")
     talk.add_argument("--verbose", action="store_true",
@@ -80,6 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.int8 and not args.calib:
             raise PlopError("--int8 needs calibration data: --calib DATA (or use --int8-dynamic)")
+        if not args.sign and (args.release_version is not None or args.no_expiry):
+            raise PlopError("--release-version / --no-expiry need --sign KEY: a release version proves nothing "
+                            "outside a signed plop.json")
+        release = release_from_args(args) if args.sign else None
         out = export_bundle(
             args.checkpoint, args.out, variant=args.variant,
             keep=[k.strip() for k in args.keep.split(",") if k.strip()] if args.keep else None,
@@ -90,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             max_accuracy_loss=args.max_accuracy_loss / 100.0,
             min_top_mode_agreement=args.min_top_mode_agreement / 100.0, tensorrt=args.tensorrt,
             tensorrt_precision=args.tensorrt_precision, progress=not args.quiet,
-            sign_key=args.sign, select_head=not args.all_heads)
+            sign_key=args.sign, select_head=not args.all_heads, release=release)
     except PlopError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -145,7 +145,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
                   opset: int = onnx_export.DEFAULT_OPSET, exporter: str = "torchscript",
                   max_accuracy_loss: float = 0.02, min_top_mode_agreement: float = verify.MIN_TOP_MODE_AGREEMENT,
                   tensorrt: bool = False, tensorrt_precision: str | None = None, progress: bool = True,
-                  sign_key: Any = None, select_head: bool = True) -> Path:
+                  sign_key: Any = None, select_head: bool = True, release: Any = None) -> Path:
     """Export ``checkpoint`` to a deployment bundle folder ``out``; returns the folder.
 
     variant / keep: "full" | "no-seg" | "ego-only" or a custom list of outputs (default full).
@@ -157,6 +157,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
     manifest says so. max_accuracy_loss: relative minADE / confADE loss allowed (0.02 = 2 %);
     min_top_mode_agreement: share of agents whose top mode must not change (0.97).
     sign_key: Ed25519 private key (PEM path) to sign the bundle with (plop.sig; see plop_runtime.signing).
+    release: the signed release version and expiry (plop_runtime.release.Release; with sign_key only).
     select_head: ship the graph in which only the commanded ego head runs (plop_export.head_select;
     recorded in reports.ego_head_selection); False keeps the one-hot over all four heads.
     tensorrt: also build a TensorRT plan where an NVIDIA GPU is present, shipped in the bundle
@@ -306,7 +307,8 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
                 manifest[trt_stage.trt.MANIFEST_KEY] = plan_info
             manifest["reports"]["kernels_observed"] = verify.observe_kernels(final_path, manifest, feeds[0])
             log.info("kernels on this CPU: %s", verify.kernels_line(manifest["reports"]["kernels_observed"]))
-            bundle_stage.write_bundle(out, final_path, manifest, sign_key=sign_key, extra_files=extra_files)
+            bundle_stage.write_bundle(out, final_path, manifest, sign_key=sign_key, extra_files=extra_files,
+                                      release=release)
             log.info("wrote %s: %s (%s), %s%s", out, bundle_stage.MODEL_NAME, _size(out / bundle_stage.MODEL_NAME),
                      bundle_stage.MANIFEST_NAME, "".join(f", {p.name}" for p in extra_files.values()))
 

@@ -28,7 +28,9 @@ from torch.utils.flop_counter import FlopCounterMode
 from plop_deploy.model import PLOP, example_inputs
 from plop_runtime import spec
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import CheckpointCorruptError, CheckpointFormatError, ConfigError, ExportError
+from plop_runtime.errors import (CheckpointCorruptError, CheckpointError, CheckpointFileError, CheckpointFormatError,
+                                 ConfigError, ExportError)
+from plop_runtime.files import open_regular
 
 PRUNED_FORMAT = "plop-pruned"
 PRUNED_VERSION = 1
@@ -192,9 +194,8 @@ def load_pruned(path: str | Path) -> PrunedModel:
     """Load a pruned checkpoint written by :func:`save_pruned` (``weights_only=True``)."""
     path = Path(path)
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
+        with open_regular(path, "pruned checkpoint", CheckpointFileError, CheckpointError) as f:
+            payload = torch.load(f, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError) as exc:
         raise CheckpointCorruptError(f"{path} is not a readable pruned checkpoint ({exc}); re-run the pruning") from None
     if not isinstance(payload, dict) or payload.get("format") != PRUNED_FORMAT:

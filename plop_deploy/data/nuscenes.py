@@ -67,7 +67,8 @@ import numpy as np
 from tqdm import tqdm
 
 from plop_runtime.config import AGENT_CLASSES, AGENT_STATES, COMMANDS
-from plop_runtime.errors import ConfigError, DataError
+from plop_runtime.errors import ConfigError, DataError, DataFileError
+from plop_runtime.files import read_regular
 from plop_runtime.frames import Detections, Frame
 from plop_runtime.geometry import relative_pose, world_to_ego, wrap_angle
 from plop_runtime.logs import DriveLogWriter
@@ -184,13 +185,13 @@ def _version_dir(dataroot: str | Path, version: str) -> Path:
 
 def _load_table(vdir: Path, name: str) -> list[dict[str, Any]]:
     path = vdir / f"{name}.json"
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         raise DataError(f"{path}: nuScenes table {name}.json is missing; extract the complete {vdir.name} "
                         f"metadata archive (it holds all {len(TABLE_FIELDS)} tables this reader needs) "
                         f"into {vdir.parent}")
     try:
-        rows = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        rows = json.loads(read_regular(path, "nuScenes table", DataFileError, DataError))
+    except (ValueError, RecursionError) as exc:
         raise DataError(f"{path}: not valid JSON ({exc}); the file is damaged, extract it again") from None
     if not isinstance(rows, list):
         raise DataError(f"{path}: expected a JSON list of records, found {type(rows).__name__}")
@@ -311,7 +312,8 @@ def _sensor_to_ego(points: np.ndarray, calibration: dict[str, Any]) -> np.ndarra
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    data = read_regular(path, "nuScenes camera image", DataFileError, DataError)
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DataError(f"{path}: not a readable image; extract that nuScenes blob again")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

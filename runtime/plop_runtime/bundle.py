@@ -37,14 +37,16 @@ import json
 import math
 import os
 import re
-import stat
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Any, Iterable
 
 from .config import IMAGE_BACKBONES, PLOPConfig
-from .errors import (BundleNotFoundError, ConfigError, IntegrityError, ManifestError, ModelFormatError,
-                     ResourceLimitError, SchemaVersionError, SignatureError, UnsafePathError)
+from .errors import (BundleFileError, BundleNotFoundError, ConfigError, IntegrityError, ManifestError,
+                     ModelFormatError, ReleaseError, ResourceLimitError, SchemaVersionError, SignatureError,
+                     UnsafePathError)
+from .files import open_regular
+from .release import RELEASE_KEY, RELEASE_SCHEMA, Release, ReleaseState, check_expiry
 from .spec import (INPUT_NAMES, MANIFEST_FORMAT, MANIFEST_SCHEMA, ONNX_METADATA_KEY, OUTPUT_NAMES, VARIANTS,
                    input_spec, inputs_for, output_spec, resolve_shape)
 
@@ -100,7 +102,10 @@ class Bundle(GraphIO):
 
     external_data: the verified bytes of each external tensor file, keyed by the location string
     the graph uses (empty for a single-file model). signed_by: the trusted key id whose signature
-    over plop.json was verified (None when no trusted keys were given).
+    over plop.json was verified (None when no trusted keys were given). trusted_key_ids: the ids of
+    the whole trusted key set the signature was checked against (None: not checked); a later use
+    with another key set must verify again (:meth:`Predictor.from_bundle` does). manifest_sha256:
+    the sha256 of the exact plop.json bytes (what the release state file records).
     """
 
     path: Path
@@ -114,6 +119,13 @@ class Bundle(GraphIO):
     outputs: tuple[IOSpec, ...]
     external_data: dict[str, bytes] = field(default_factory=dict)
     signed_by: str | None = None  # key id of the trusted key whose signature was checked, None: not checked
+    trusted_key_ids: frozenset[str] | None = None
+    manifest_sha256: str = ""
+
+    @property
+    def release(self) -> Release | None:
+        """The signed release metadata (version, expiry) of plop.json, None when it has none."""
+        return Release.from_manifest(self.manifest)
 
     def output(self, name: str) -> IOSpec | None:
         for s in self.outputs:
@@ -166,19 +178,11 @@ def safe_join(root: Path, reference: object, what: str) -> Path:
 
 
 def _read_bounded(path: Path, limit: int, what: str, expected_size: int | None = None) -> bytes:
-    """Read ``path`` whole after checking its size (and, when given, that it equals ``expected_size``)
-    against ``limit`` from the open descriptor, so nothing larger is ever allocated."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise BundleNotFoundError(f"{what}: {path} is missing from the bundle; the bundle is incomplete, copy it "
-                                  f"again or re-export it") from None
-    except OSError as exc:
-        raise BundleNotFoundError(f"{what}: {path} cannot be opened ({exc})") from None
-    with os.fdopen(fd, "rb") as f:
+    """Read ``path`` whole after checking, on the open descriptor, that it is a regular file and that its
+    size is within ``limit`` (and, when given, equals ``expected_size``), so nothing larger is ever
+    allocated and a FIFO or device never blocks the load (:func:`plop_runtime.files.open_regular`)."""
+    with open_regular(path, what, BundleFileError, BundleNotFoundError) as f:
         st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise BundleNotFoundError(f"{what}: {path} is not a regular file")
         if st.st_size > limit:
             raise ResourceLimitError(f"{what}: {path} is {st.st_size} bytes, more than the {limit} this loader "
                                      f"accepts (max_file_bytes); refused before reading it")
@@ -195,7 +199,7 @@ def _read_verified(root: Path, entry: dict[str, Any], key: str, limit: int) -> b
     """Read one manifest ``files`` entry once and check its size (before reading) and sha256."""
     what = f"plop.json files.{key}"
     path = safe_join(root, entry["path"], what)
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         raise BundleNotFoundError(f"{what}: {entry['path']!r} is missing from the bundle {root}; the bundle is "
                                   f"incomplete, copy it again or re-export it")
     data = _read_bounded(path, limit, what, expected_size=entry["bytes"])
@@ -409,10 +413,13 @@ def manifest_without_hash(manifest: dict[str, Any]) -> dict[str, Any]:
 
 
 def _comparable(manifest: dict[str, Any]) -> dict[str, Any]:
-    """Manifest minus every file's sha256 and size: the exporter embeds the manifest before it hashes
-    any file, so only the identity of the files (their paths) is compared; their content is checked
-    against the hashes in plop.json."""
+    """Manifest minus every file's sha256 and size and minus ``release``: the exporter embeds the
+    manifest before it hashes any file, so only the identity of the files (their paths) is compared
+    (their content is checked against the hashes in plop.json), and the release version and expiry
+    are set when the bundle is signed, after the model was written (they are covered by the
+    signature over plop.json, not by the embedded copy)."""
     out = manifest_without_hash(manifest)
+    out.pop(RELEASE_KEY, None)
     files = out.get("files")
     if isinstance(files, dict):
         for entry in files.values():
@@ -526,6 +533,7 @@ MANIFEST_JSON_SCHEMA: dict[str, Any] = {
         "opset": {"type": "integer", "minimum": 1, "maximum": 1000},
         "exporter": {"type": "string", "maxLength": 200},
         "created": {"type": "string", "maxLength": 200},
+        RELEASE_KEY: RELEASE_SCHEMA,
     },
 }
 
@@ -690,7 +698,8 @@ def parse_manifest(text: str | bytes, where: str = MANIFEST_NAME) -> dict[str, A
 
 
 def load_bundle(path: str | Path, trusted_keys: Iterable[Any] | None = None,
-                max_file_bytes: int = MAX_FILE_BYTES) -> Bundle:
+                max_file_bytes: int = MAX_FILE_BYTES, state_file: str | os.PathLike | None = None,
+                now: Any = None) -> Bundle:
     """Load and verify a bundle folder (or the path of its plop.json).
 
     trusted_keys: Ed25519 public keys (PEM paths, PEM bytes, raw bytes or key objects; see
@@ -699,13 +708,48 @@ def load_bundle(path: str | Path, trusted_keys: Iterable[Any] | None = None,
     checks hashes only (corruption, not a consistent rewrite). max_file_bytes: the largest
     bundle file read (its size is checked before it is read).
 
+    Release checks (:mod:`plop_runtime.release`; they need ``trusted_keys``, since an unsigned
+    version number proves nothing): a signed ``release.expires`` before ``now`` (Unix seconds or
+    an aware datetime; default this computer's clock) is an ExpiredBundleError. state_file: the
+    integrator's record of the last accepted release; a bundle with an older version, or the same
+    version with another plop.json, is a RollbackError, and a bundle accepted here is recorded
+    in it (atomically). Predictor.from_bundle records only once the engine accepted the graph too.
+
+    Every file is opened without blocking and must be a regular file (a FIFO, device or folder in
+    its place is a BundleFileError, a subclass of UnsafePathError).
+
     Raises BundleNotFoundError (folder, manifest or a file missing), ManifestError (bad JSON,
     a field of the wrong type or out of range, inconsistent manifest, or a model.onnx carrying
     another model's manifest), SchemaVersionError (newer schema), UnsafePathError (a reference
-    leaving the folder, plop.json itself included), IntegrityError (size or sha256 mismatch),
-    ModelFormatError (model.onnx not walkable), ResourceLimitError (a file or a tensor too
-    large), SignatureError (unsigned, untrusted key, or a signature that fails).
+    leaving the folder, plop.json itself included; BundleFileError: not a regular file),
+    IntegrityError (size or sha256 mismatch), ModelFormatError (model.onnx not walkable),
+    ResourceLimitError (a file or a tensor too large), SignatureError (unsigned, untrusted key,
+    or a signature that fails), ReleaseError (RollbackError, ExpiredBundleError, a state file
+    without trusted keys or unreadable).
     """
+    bundle = _load(path, trusted_keys, max_file_bytes, now)
+    if state_file is not None:
+        state = release_state(state_file, bundle)
+        state.check(bundle.release, bundle.manifest_sha256, f"bundle {bundle.path}")
+        state.record(bundle.release, bundle.manifest_sha256, bundle.signed_by)
+    return bundle
+
+
+def release_state(state_file: str | os.PathLike, bundle: Bundle) -> ReleaseState:
+    """The release state file for ``bundle``; ReleaseError when the bundle's signature was not checked."""
+    if bundle.trusted_key_ids is None:
+        raise ReleaseError(f"state_file {state_file} was given without trusted_keys: a release version that no "
+                           f"signature covers proves nothing; pass trusted_keys as well")
+    return ReleaseState(state_file)
+
+
+def check_release_expiry(bundle: Bundle, now: Any = None) -> None:
+    """ExpiredBundleError when the signed release of ``bundle`` expired (unsigned bundles: not checked)."""
+    if bundle.trusted_key_ids is not None:
+        check_expiry(bundle.release, now, f"bundle {bundle.path}")
+
+
+def _load(path: str | Path, trusted_keys: Iterable[Any] | None, max_file_bytes: int, now: Any) -> Bundle:
     if not isinstance(path, (str, os.PathLike)):
         raise BundleNotFoundError(f"bundle path must be a folder path (str or Path), got {type(path).__name__}")
     if not isinstance(max_file_bytes, int) or isinstance(max_file_bytes, bool) or max_file_bytes < 1:
@@ -722,10 +766,11 @@ def load_bundle(path: str | Path, trusted_keys: Iterable[Any] | None = None,
     safe_join(root, MANIFEST_NAME, MANIFEST_NAME)  # plop.json itself may not be a symlink out of the folder
     manifest_bytes = _read_bounded(manifest_path, MAX_MANIFEST_BYTES, MANIFEST_NAME)
 
-    signed_by = None
+    signed_by = key_ids = None
     if trusted_keys is not None:
-        from .signing import SIGNATURE_NAME, MAX_SIGNATURE_BYTES, verify_manifest
+        from .signing import SIGNATURE_NAME, MAX_SIGNATURE_BYTES, trusted_key_ids, verify_manifest
 
+        keys = trusted_key_ids(trusted_keys)
         sig_path = root / SIGNATURE_NAME
         signature = None
         if sig_path.exists() or sig_path.is_symlink():
@@ -734,7 +779,8 @@ def load_bundle(path: str | Path, trusted_keys: Iterable[Any] | None = None,
                 signature = _read_bounded(sig_path, MAX_SIGNATURE_BYTES, SIGNATURE_NAME)
             except ResourceLimitError as exc:
                 raise SignatureError(str(exc)) from None
-        signed_by = verify_manifest(manifest_bytes, signature, trusted_keys, where=f"bundle {root}")
+        signed_by = verify_manifest(manifest_bytes, signature, list(keys.values()), where=f"bundle {root}")
+        key_ids = frozenset(keys)
 
     manifest = parse_manifest(manifest_bytes, str(manifest_path))
     try:
@@ -797,6 +843,8 @@ def load_bundle(path: str | Path, trusted_keys: Iterable[Any] | None = None,
                                 f"{MANIFEST_NAME} does not list under files (so it cannot be verified)")
         external[location] = _read_verified(root, files[key], key, max_file_bytes)
 
-    return Bundle(path=root, manifest=manifest, config=config, model_bytes=model_bytes, sha256=sha,
-                  variant=variant, precision=precision, inputs=inputs, outputs=outputs, external_data=external,
-                  signed_by=signed_by)
+    bundle = Bundle(path=root, manifest=manifest, config=config, model_bytes=model_bytes, sha256=sha,
+                    variant=variant, precision=precision, inputs=inputs, outputs=outputs, external_data=external,
+                    signed_by=signed_by, trusted_key_ids=key_ids, manifest_sha256=sha256_hex(manifest_bytes))
+    check_release_expiry(bundle, now)
+    return bundle

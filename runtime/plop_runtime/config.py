@@ -12,7 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from .errors import ConfigError, ConfigFileError
+from .files import read_text
+
+MAX_CONFIG_BYTES = 1024 * 1024
 
 CONFIG_VERSION = 2
 # Version 1 named the image encoder's stage widths and depths after VGG; from_dict reads those names.
@@ -236,7 +239,8 @@ class PLOPConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "PLOPConfig":
-        return cls.from_json(Path(path).read_text())
+        """A config JSON file, opened without blocking (ConfigFileError for a FIFO, device or folder)."""
+        return cls.from_json(read_text(path, "config file", ConfigFileError, ConfigError, limit=MAX_CONFIG_BYTES))
 
     @classmethod
     def preset(cls, name: str) -> "PLOPConfig":

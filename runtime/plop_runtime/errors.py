@@ -12,8 +12,19 @@ class PlopError(Exception):
     """Root of every error this project raises on purpose."""
 
 
+class SpecialFileError(PlopError):
+    """A path that must be a regular file is a FIFO, a device, a socket or a folder (plop_runtime.files).
+
+    Raised as one of the subclasses below, so that it is also the error of the domain the file
+    belongs to (a bundle, a key, a dataset, a checkpoint, a config)."""
+
+
 class ConfigError(PlopError, ValueError):
     """A configuration value is out of range or inconsistent."""
+
+
+class ConfigFileError(ConfigError, SpecialFileError):
+    """A configuration file is not a regular file."""
 
 
 class InputError(PlopError, ValueError):
@@ -29,7 +40,7 @@ class TimestampError(InputError):
 
 
 class FrameRateError(TimestampError):
-    """Frames closer together than tracks.MIN_FRAME_GAP model steps: the stream is faster than 10 Hz."""
+    """The stream's timestamps cannot be placed on the model's time grid (see plop_runtime.tracks)."""
 
 
 class BundleError(PlopError):
@@ -64,12 +75,40 @@ class OutputContractError(ModelFormatError):
     """The graph's outputs (names, shapes, dtypes) differ from what plop.json declares."""
 
 
+class ProbeValueError(OutputContractError):
+    """The load-time probe inference gave non-finite or invalid values (NaN weights, sigma <= 0, ...)."""
+
+
 class SignatureError(BundleError):
     """Trusted keys were given and the bundle is unsigned, signed by another key, or its signature fails."""
 
 
+class BundleFileError(UnsafePathError, SpecialFileError):
+    """A bundle file (plop.json, plop.sig, model.onnx, external data) is not a regular file."""
+
+
+class ReleaseError(BundleError):
+    """The signed release metadata (plop.json ``release``: version, expiry) refuses this bundle."""
+
+
+class RollbackError(ReleaseError):
+    """The bundle's release version is older than (or reuses) the last one this vehicle accepted."""
+
+
+class ExpiredBundleError(ReleaseError):
+    """The bundle's signed expiry time has passed."""
+
+
+class ReleaseStateFileError(ReleaseError, SpecialFileError):
+    """The release state file is not a regular file."""
+
+
 class ResourceLimitError(BundleError):
     """A bundle file or a configuration size is beyond the runtime's bounds (refused before allocating)."""
+
+
+class KeyFileError(SignatureError, SpecialFileError):
+    """A key file (trusted public key, signing key) is not a regular file."""
 
 
 class EngineError(PlopError):
@@ -88,12 +127,20 @@ class DataError(PlopError):
     """A dataset directory, drive log or sample shard is missing, partial or malformed."""
 
 
+class DataFileError(DataError, SpecialFileError):
+    """A drive-log or sample file (or dataset.json) is not a regular file."""
+
+
 class SampleMismatchError(DataError):
     """Samples on disk were built with preprocessing a model config does not share."""
 
 
 class CheckpointError(PlopError):
     """A checkpoint cannot be loaded."""
+
+
+class CheckpointFileError(CheckpointError, SpecialFileError):
+    """The checkpoint path is not a regular file."""
 
 
 class CheckpointFormatError(CheckpointError):

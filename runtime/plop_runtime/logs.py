@@ -24,11 +24,13 @@ import cv2
 import numpy as np
 
 from .config import COMMANDS
-from .errors import DataError
+from .errors import DataError, DataFileError
+from .files import open_regular, read_regular
 from .frames import Detections, Frame
 
 LOG_FORMAT = "plop-drive-log"
 LOG_VERSION = 1
+MAX_META_BYTES = 16 * 1024 * 1024  # log.json
 
 
 class DriveLogWriter:
@@ -101,24 +103,28 @@ class DriveLog:
 
     @classmethod
     def open(cls, folder: str | Path) -> "DriveLog":
+        """Open a scene folder. Every file is opened without blocking and must be a regular file
+        (a FIFO, device or folder in its place is a DataFileError, a DataError)."""
         folder = Path(folder)
         meta_path = folder / "log.json"
-        if not meta_path.is_file():
+        if not meta_path.exists() and not meta_path.is_symlink():
             raise DataError(f"{folder} is not a drive log: log.json is missing")
         try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as exc:
+            meta = json.loads(read_regular(meta_path, "drive log", DataFileError, DataError, limit=MAX_META_BYTES))
+        except (ValueError, RecursionError) as exc:
             raise DataError(f"{meta_path}: not valid JSON ({exc})") from None
+        if not isinstance(meta, dict):
+            raise DataError(f"{meta_path}: expected a JSON object, found {type(meta).__name__}")
         if meta.get("format") != LOG_FORMAT:
             raise DataError(f"{meta_path}: format is {meta.get('format')!r}, expected {LOG_FORMAT!r}")
         if int(meta.get("version", 0)) > LOG_VERSION:
             raise DataError(f"{meta_path}: log version {meta['version']} is newer than {LOG_VERSION}; upgrade plop-runtime")
         for name in ("frames.npz", "detections.npz"):
-            if not (folder / name).is_file():
+            if not (folder / name).exists() and not (folder / name).is_symlink():
                 raise DataError(f"{folder}: {name} is missing (was the log written completely?)")
-        with np.load(folder / "frames.npz") as f:
+        with open_regular(folder / "frames.npz", "drive log", DataFileError, DataError) as raw, np.load(raw) as f:
             ts, pose, cmd = f["timestamp"], f["ego_pose"], f["command"].astype(np.int64)
-        with np.load(folder / "detections.npz") as d:
+        with open_regular(folder / "detections.npz", "drive log", DataFileError, DataError) as raw, np.load(raw) as d:
             det = {k: d[k] for k in ("frame", "track_id", "cls", "state", "box")}
         n = len(ts)
         if n != int(meta["num_frames"]) or pose.shape != (n, 3) or cmd.shape != (n,):
@@ -148,25 +154,31 @@ class DriveLog:
 
     def lidar(self, i: int) -> np.ndarray:
         path = self.folder / "lidar" / f"{i:06d}.npy"
-        if not path.is_file():
+        if not path.exists() and not path.is_symlink():
             raise DataError(f"{self.folder}: lidar sweep {path.name} is missing")
-        return np.load(path)
+        with open_regular(path, "lidar sweep", DataFileError, DataError) as f:
+            try:
+                return np.load(f)
+            except (ValueError, OSError, EOFError) as exc:
+                raise DataError(f"{path}: not a readable .npy sweep ({exc})") from None
+
+    def _picture(self, path: Path, flags: int) -> np.ndarray | None:
+        """An image file decoded by OpenCV from bytes read through open_regular (None when absent)."""
+        if not path.exists() and not path.is_symlink():
+            return None
+        data = read_regular(path, "drive log image", DataFileError, DataError)
+        picture = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        if picture is None:
+            raise DataError(f"{path}: not a readable image")
+        return picture
 
     def image(self, i: int) -> np.ndarray | None:
         """RGB uint8 (H, W, 3), or None if the camera frame was not recorded."""
-        path = self.folder / "camera" / f"{i:06d}.jpg"
-        if not path.is_file():
-            return None
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise DataError(f"{path}: not a readable image")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        bgr = self._picture(self.folder / "camera" / f"{i:06d}.jpg", cv2.IMREAD_COLOR)
+        return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
     def seg(self, i: int) -> np.ndarray | None:
-        path = self.folder / "seg" / f"{i:06d}.png"
-        if not path.is_file():
-            return None
-        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        return self._picture(self.folder / "seg" / f"{i:06d}.png", cv2.IMREAD_UNCHANGED)
 
     def frame(self, i: int, with_image: bool = True) -> Frame:
         if not 0 <= i < self.num_frames:

@@ -28,10 +28,10 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .bundle import Bundle, load_bundle
+from .bundle import Bundle, check_release_expiry, load_bundle, release_state
 from .config import AGENT_CLASSES
 from .engines import Runner, create_runner
-from .errors import CommandError, FeedError, InputError
+from .errors import CommandError, FeedError, InputError, SignatureError
 from .frames import Frame
 from .health import HealthReport
 from .outputs import AgentPrediction, OutputDecoder, Prediction, check_outputs, seg_classes
@@ -77,7 +77,8 @@ class Predictor:
     @classmethod
     def from_bundle(cls, path: str | Path | Bundle, engine: str = "onnxruntime", threads: int = 2,
                     color: str = "rgb", deadline_ms: float = 100.0, trusted_keys: Iterable[Any] | None = None,
-                    pose_limits: PoseLimits | None = None, **engine_options: Any) -> "Predictor":
+                    pose_limits: PoseLimits | None = None, state_file: str | os.PathLike | None = None,
+                    now: Any = None, **engine_options: Any) -> "Predictor":
         """Load and verify a bundle, build the engine session from its verified bytes.
 
         engine: a name in ``plop_runtime.engines.ENGINES``; engine_options go to its runner
@@ -85,25 +86,57 @@ class Predictor:
         color: channel order of the camera frames given ("rgb" or "bgr").
         deadline_ms: the per-tick budget the health report's ``overrun`` is judged against.
         trusted_keys: Ed25519 public keys; when given, an unsigned or wrongly signed bundle is a
-        SignatureError (see :func:`plop_runtime.bundle.load_bundle`). A Bundle passed in must
-        have been loaded with the same keys.
+        SignatureError (see :func:`plop_runtime.bundle.load_bundle`). A Bundle passed in was
+        verified against the key set it carries (``trusted_key_ids``); with any other key set it
+        is verified again from its folder (and must be the same bundle there), never trusted as is.
         pose_limits: the ego-motion bounds behind the ``pose_glitch`` flag (default PoseLimits()).
+        state_file / now: the release checks (:mod:`plop_runtime.release`, with trusted_keys): a
+        bundle older than the last one accepted is a RollbackError, one past its signed expiry
+        at ``now`` (default this computer's clock) an ExpiredBundleError; the state file records
+        this bundle only once the engine has accepted it (the probe inference passed).
         """
         if isinstance(path, Bundle):
-            bundle = path
-            if trusted_keys is not None and bundle.signed_by is None:
-                from .errors import SignatureError
-
-                raise SignatureError("trusted_keys were given with a Bundle loaded without them; pass the path, or "
-                                     "load_bundle(path, trusted_keys=...)")
+            bundle = cls._verified_for(path, trusted_keys, now)
         elif isinstance(path, (str, os.PathLike)):
-            bundle = load_bundle(path, trusted_keys=trusted_keys)
+            bundle = load_bundle(path, trusted_keys=trusted_keys, now=now)
         else:
             raise InputError(f"path must be a bundle folder (str or Path) or a Bundle, got {type(path).__name__}")
         if not isinstance(engine, str):
             raise InputError(f"engine must be an engine name (str), got {type(engine).__name__}")
+        state = None
+        if state_file is not None:
+            state = release_state(state_file, bundle)
+            state.check(bundle.release, bundle.manifest_sha256, f"bundle {bundle.path}")
         runner = create_runner(engine, bundle, threads=threads, **engine_options)
-        return cls(bundle, runner, color=color, deadline_ms=deadline_ms, pose_limits=pose_limits)
+        predictor = cls(bundle, runner, color=color, deadline_ms=deadline_ms, pose_limits=pose_limits)
+        if state is not None:
+            try:
+                state.record(bundle.release, bundle.manifest_sha256, bundle.signed_by)
+            except BaseException:
+                predictor.close()
+                raise
+        return predictor
+
+    @staticmethod
+    def _verified_for(bundle: Bundle, trusted_keys: Iterable[Any] | None, now: Any) -> Bundle:
+        """``bundle`` if it was verified against exactly ``trusted_keys`` (or none are asked for); else the
+        same bundle verified again from its folder with these keys (SignatureError when it fails or the
+        folder now holds another bundle)."""
+        if trusted_keys is None:
+            return bundle
+        from .signing import trusted_key_ids
+
+        wanted = frozenset(trusted_key_ids(trusted_keys))
+        if bundle.trusted_key_ids == wanted:
+            check_release_expiry(bundle, now)
+            return bundle
+        again = load_bundle(bundle.path, trusted_keys=trusted_keys, now=now)
+        if again.manifest_sha256 != bundle.manifest_sha256 or again.sha256 != bundle.sha256:
+            raise SignatureError(f"the Bundle given was loaded from {bundle.path}, which now holds another bundle "
+                                 f"(plop.json sha256 {again.manifest_sha256[:16]}..., the Bundle's "
+                                 f"{bundle.manifest_sha256[:16] or 'unknown'}...); load it again with these "
+                                 f"trusted_keys")
+        return again
 
     @property
     def times(self) -> np.ndarray:

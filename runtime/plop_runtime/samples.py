@@ -30,7 +30,8 @@ from typing import Iterator
 import numpy as np
 
 from .config import PLOPConfig
-from .errors import ConfigError, DataError, SampleMismatchError
+from .errors import ConfigError, DataError, DataFileError, SampleMismatchError
+from .files import open_regular, read_regular
 from .image import normalise_image
 from .spec import INPUT_NAMES
 
@@ -218,13 +219,45 @@ def _available_keys(dataset: Path) -> list[str]:
     return sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
 
 
+MAX_JSON_BYTES = 64 * 1024 * 1024  # dataset.json, shard.json
+
+
+def read_json(path: Path, what: str) -> object:
+    """A dataset JSON file (dataset.json, shard.json), opened without blocking: DataError (DataFileError for a
+    FIFO, device or folder) when it is missing, not a regular file or not JSON."""
+    data = read_regular(path, what, DataFileError, DataError, limit=MAX_JSON_BYTES)
+    try:
+        return json.loads(data)
+    except (ValueError, RecursionError) as exc:
+        raise DataError(f"{path}: not valid JSON ({exc})") from None
+
+
 def _recorded_count(dataset: Path, key: str, split: str) -> int | None:
     """The sample count dataset.json records for this set and split (None where it records none)."""
-    try:
-        meta = json.loads((dataset / "dataset.json").read_text())
-        return int(meta["samples"][key]["count"][split])
-    except (OSError, ValueError, KeyError, TypeError):
+    path = dataset / "dataset.json"
+    if not path.exists() and not path.is_symlink():
         return None
+    meta = read_json(path, "dataset.json")
+    try:
+        return int(meta["samples"][key]["count"][split])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def open_npy(path: Path, what: str = "sample field") -> np.ndarray:
+    """A read-only memory map of the .npy file ``path``, opened through :func:`plop_runtime.files.open_regular`
+    (np.load cannot memory-map an open file, so the header is read here). DataError when unreadable."""
+    with open_regular(path, what, DataFileError, DataError) as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            header = (np.lib.format.read_array_header_1_0 if version == (1, 0) else
+                      np.lib.format.read_array_header_2_0)
+            shape, fortran, dtype = header(f)
+            if dtype.hasobject:
+                raise ValueError("object arrays cannot be memory-mapped (they need pickle)")
+            return np.memmap(f, dtype=dtype, mode="r", shape=shape, order="F" if fortran else "C", offset=f.tell())
+        except (ValueError, OSError) as exc:
+            raise DataError(f"{path}: not a readable .npy ({exc}); {BUILD_HINT}") from None
 
 
 class SampleReader:
@@ -251,7 +284,7 @@ class SampleReader:
             key = sample_key(image_size)
         self.key = key
         root = self.dataset / "samples" / key
-        if not (root / "config.json").is_file():
+        if not (root / "config.json").exists() and not (root / "config.json").is_symlink():
             raise DataError(f"{self.dataset}: no samples for image size {key} (have {keys or 'none'}); {BUILD_HINT}")
         self.config = PLOPConfig.load(root / "config.json")
         self.fields = sample_fields(self.config)
@@ -277,13 +310,13 @@ class SampleReader:
 
     def _check_meta(self, folder: Path) -> int:
         meta_path = folder / "shard.json"
-        if not meta_path.is_file():
+        if not meta_path.exists() and not meta_path.is_symlink():
             raise DataError(f"{folder}: shard.json is missing (partial shard); {BUILD_HINT}")
         try:
-            meta = json.loads(meta_path.read_text())
+            meta = read_json(meta_path, "shard.json")
             count = int(meta["count"])
             dtypes, shapes = meta["dtypes"], meta["shapes"]
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"{meta_path}: malformed shard.json ({exc}); {BUILD_HINT}") from None
         problems = []
         for name, (dtype, shape) in self.fields.items():
@@ -304,12 +337,9 @@ class SampleReader:
                 shard = {}
                 for name, (dtype, shape) in self.fields.items():
                     path = folder / f"{name}.npy"
-                    if not path.is_file():
+                    if not path.exists() and not path.is_symlink():
                         raise DataError(f"{path} is missing; {BUILD_HINT}")
-                    try:
-                        arr = np.load(path, mmap_mode="r")
-                    except ValueError as exc:
-                        raise DataError(f"{path}: not a readable .npy ({exc}); {BUILD_HINT}") from None
+                    arr = open_npy(path)
                     if arr.dtype != np.dtype(dtype) or arr.shape != (count, *shape):
                         raise DataError(f"{path}: {arr.dtype} {arr.shape} disagrees with shard.json "
                                         f"({dtype} {(int(count), *shape)}); {BUILD_HINT}")

@@ -16,6 +16,10 @@ Keys are PEM files (PKCS#8 private key, SubjectPublicKeyInfo public key) as ``pl
 writes them. The private key is written unencrypted with mode 0600: keep it on the build machine
 (or in a hardware module), never in a vehicle image; the vehicle only needs the public key.
 
+The signer signs only what verifies (:func:`sign_bundle` loads the bundle first: hashes, paths,
+embedded manifest), and sets the release version and expiry inside plop.json before signing
+(:mod:`plop_runtime.release`: the vehicle's anti-rollback and expiry checks read them).
+
 The Ed25519 arithmetic is PyCA ``cryptography``'s (OpenSSL underneath): a maintained library with
 constant-time implementations, rather than anything written here.
 """
@@ -31,7 +35,8 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Union
 
-from .errors import SignatureError
+from .errors import KeyFileError, SignatureError
+from .files import read_regular, write_atomic
 
 SIGNATURE_NAME = "plop.sig"
 SIGNATURE_FORMAT = "plop-signature"
@@ -67,14 +72,8 @@ def key_id(public_key: Any) -> str:
 
 
 def _read_small(path: Path, limit: int, what: str) -> bytes:
-    try:
-        with open(path, "rb") as f:
-            data = f.read(limit + 1)
-    except OSError as exc:
-        raise SignatureError(f"{what} {path} cannot be read: {exc}") from None
-    if len(data) > limit:
-        raise SignatureError(f"{what} {path} is larger than {limit} bytes; not a key or signature file")
-    return data
+    """A key file's bytes: a regular file (never a FIFO or device: :mod:`plop_runtime.files`) of at most ``limit``."""
+    return read_regular(path, what, KeyFileError, SignatureError, limit=limit, limit_error=SignatureError)
 
 
 def load_public_key(key: KeyLike) -> Any:
@@ -128,13 +127,16 @@ def load_private_key(key: KeyLike) -> Any:
 def generate_keypair(prefix: str | Path, overwrite: bool = False) -> tuple[Path, Path]:
     """Write ``<prefix>.key`` (private, PKCS#8 PEM, mode 0600) and ``<prefix>.pub`` (public PEM).
 
-    Refuses to replace existing files unless ``overwrite``. Returns (private path, public path).
+    Refuses to replace existing files (a dangling symlink included) unless ``overwrite``; with
+    ``overwrite`` a symlink is replaced, never written through. Each file is written to a
+    temporary file in the same folder (the private one created with mode 0600) and moved into
+    place, so no half-written key is ever visible. Returns (private path, public path).
     """
     ed25519, serialization, _ = _crypto()
     prefix = Path(prefix)
     private_path, public_path = prefix.with_name(prefix.name + ".key"), prefix.with_name(prefix.name + ".pub")
     if not overwrite:
-        existing = [str(p) for p in (private_path, public_path) if p.exists()]
+        existing = [str(p) for p in (private_path, public_path) if p.exists() or p.is_symlink()]
         if existing:
             raise SignatureError(f"{existing} already exist; pass another name or overwrite=True (--force)")
     private = ed25519.Ed25519PrivateKey.generate()
@@ -142,14 +144,46 @@ def generate_keypair(prefix: str | Path, overwrite: bool = False) -> tuple[Path,
                                         serialization.NoEncryption())
     public_pem = private.public_key().public_bytes(serialization.Encoding.PEM,
                                                    serialization.PublicFormat.SubjectPublicKeyInfo)
-    prefix.parent.mkdir(parents=True, exist_ok=True)
-    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | (0 if overwrite else os.O_EXCL)
-    fd = os.open(private_path, flags, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(private_pem)
-    os.chmod(private_path, 0o600)
-    public_path.write_bytes(public_pem)
+    try:
+        prefix.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SignatureError(f"cannot create the key folder {prefix.parent}: {exc.strerror or exc}") from None
+    written: list[Path] = []
+    try:
+        for path, data in ((private_path, private_pem), (public_path, public_pem)):
+            _publish(path, data, overwrite)
+            written.append(path)
+    except BaseException:
+        for path in written:  # never leave a private key without its public half (or the reverse)
+            path.unlink(missing_ok=True)
+        raise
     return private_path, public_path
+
+
+def _publish(path: Path, data: bytes, overwrite: bool) -> None:
+    """Write ``data`` to a private temporary file beside ``path`` (mode 0600), fsync it, then move it into
+    place: ``os.replace`` with ``overwrite`` (a symlink at ``path`` is replaced, not followed), else a
+    hard link, which fails when anything (a dangling symlink too) already has the name."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-")
+    except OSError as exc:
+        raise SignatureError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            os.link(tmp, path)
+    except FileExistsError:
+        raise SignatureError(f"{path} already exists (a file or a symlink); pass another name or overwrite=True "
+                             f"(--force)") from None
+    except OSError as exc:
+        raise SignatureError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        Path(tmp).unlink(missing_ok=True)
 
 
 def sign_manifest(manifest_bytes: bytes, private_key: KeyLike) -> dict[str, Any]:
@@ -160,24 +194,40 @@ def sign_manifest(manifest_bytes: bytes, private_key: KeyLike) -> dict[str, Any]
             "key_id": key_id(key.public_key()), "signature": base64.b64encode(signature).decode("ascii")}
 
 
-def sign_bundle(folder: str | Path, private_key: KeyLike) -> Path:
-    """Sign ``folder``/plop.json: write ``folder``/plop.sig atomically. Returns its path."""
+def sign_bundle(folder: str | Path, private_key: KeyLike, release: Any = None) -> Path:
+    """Sign ``folder``/plop.json after verifying the bundle: write ``folder``/plop.sig atomically. Returns its path.
+
+    Only what verifies is signed: the bundle is loaded first (:func:`plop_runtime.bundle.load_bundle`
+    without keys: every file's size and sha256, the path checks, the manifest embedded in model.onnx),
+    so a folder whose files no longer match its manifest is refused (IntegrityError and the other
+    BundleErrors) instead of being signed, and the signature covers the exact plop.json bytes that
+    were verified. release: a :class:`plop_runtime.release.Release` (version, expiry) written into
+    plop.json's ``release`` before signing (plop.json is replaced atomically); None keeps the one it
+    has.
+    """
+    from .bundle import MAX_MANIFEST_BYTES, load_bundle, parse_manifest
+    from .errors import BundleFileError, BundleNotFoundError
+
     folder = Path(folder)
     manifest = folder / "plop.json"
-    if not manifest.is_file() or manifest.is_symlink():
-        raise SignatureError(f"{folder} holds no plop.json to sign (or it is a symlink); sign the folder plop-export "
-                             f"wrote")
-    record = sign_manifest(manifest.read_bytes(), private_key)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".plop.sig.tmp-")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(json.dumps(record, indent=2) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, folder / SIGNATURE_NAME)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    if manifest.is_symlink():
+        raise SignatureError(f"{manifest} is a symlink; sign the folder plop-export wrote (real files only)")
+    key = load_private_key(private_key)  # a bad key fails before anything is read or written
+    bundle = load_bundle(folder)
+    data = read_regular(manifest, "plop.json", BundleFileError, BundleNotFoundError, limit=MAX_MANIFEST_BYTES)
+    if hashlib.sha256(data).hexdigest() != bundle.manifest_sha256:
+        raise SignatureError(f"{manifest} changed while the bundle was being verified; sign it again")
+    if release is not None:
+        from .release import RELEASE_KEY, Release
+
+        if not isinstance(release, Release):
+            raise SignatureError(f"release must be a plop_runtime.release.Release, got {type(release).__name__}")
+        content = dict(bundle.manifest)
+        content[RELEASE_KEY] = release.to_manifest()
+        data = (json.dumps(content, indent=2, allow_nan=False) + "\n").encode("utf-8")
+        parse_manifest(data, str(manifest))  # the schema holds for what is about to be signed
+        write_atomic(manifest, data)
+    write_atomic(folder / SIGNATURE_NAME, (json.dumps(sign_manifest(data, key), indent=2) + "\n").encode("utf-8"))
     return folder / SIGNATURE_NAME
 
 

@@ -31,3 +31,17 @@ def tick_kernels(request, monkeypatch):
                         "with a C compiler (pip install -e ./runtime)")
         pytest.skip("plop_runtime._kernels not built (no C compiler at install time)")
     return request.param
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint_path(tmp_path_factory):
+    """A seeded tiny PLOP checkpoint file written by plop_deploy (skipped without torch)."""
+    torch = pytest.importorskip("torch")
+    from plop_deploy.checkpoint import save_checkpoint
+    from plop_deploy.model import PLOP
+    from plop_runtime.config import PLOPConfig
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
+    save_checkpoint(path, PLOP(PLOPConfig.preset("tiny")), step=1, epoch=0)
+    return path

@@ -343,16 +343,8 @@ class _Payload:
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    from plop_deploy.checkpoint import save_checkpoint
-    from plop_deploy.model import PLOP
-    from plop_runtime.config import PLOPConfig
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
-    save_checkpoint(path, PLOP(PLOPConfig.preset("tiny")), step=1, epoch=0)
-    return path
+def checkpoint(tiny_checkpoint_path):
+    return tiny_checkpoint_path  # tests/runtime/conftest.py
 
 
 @pytest.mark.parametrize("where", ["meta", "state_dict", "top"])

@@ -31,19 +31,6 @@ def keys(tmp_path_factory):
     return {"vendor": vendor, "attacker": attacker}
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint_path(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    from plop_deploy.checkpoint import save_checkpoint
-    from plop_deploy.model import PLOP
-    from plop_runtime.config import PLOPConfig
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
-    save_checkpoint(path, PLOP(PLOPConfig.preset("tiny")), step=1, epoch=0)
-    return path
-
-
 @pytest.fixture
 def signed(tmp_path, keys):
     return bf.make_bundle(tmp_path, sign_key=keys["vendor"][0])
@@ -194,3 +181,77 @@ def test_signed_prediction_matches_unsigned(signed, keys, tmp_path):
     with Predictor.from_bundle(signed, trusted_keys=[keys["vendor"][1]], threads=1) as a, \
             Predictor.from_bundle(bf.make_bundle(tmp_path / "u"), threads=1) as b:
         np.testing.assert_array_equal(a.predict(frames).ego.means, b.predict(frames).ego.means)
+
+
+# --- a verification is bound to the key set it was made with (issue 26, class 2) ------------------
+
+def test_a_bundle_verified_for_other_keys_is_verified_again_or_refused(signed, keys):
+    vendor, attacker = keys["vendor"][1], keys["attacker"][1]
+    vendor_id, attacker_id = key_id(load_public_key(vendor)), key_id(load_public_key(attacker))
+    by_vendor = load_bundle(signed, trusted_keys=[vendor])
+    assert by_vendor.trusted_key_ids == frozenset({vendor_id})
+    # Verified for the vendor's key: with only the attacker's key trusted it must not load.
+    with pytest.raises(SignatureError, match="not among the trusted keys"):
+        Predictor.from_bundle(by_vendor, trusted_keys=[attacker])
+    with Predictor.from_bundle(by_vendor, trusted_keys=[vendor], threads=1) as p:
+        assert p.bundle is by_vendor  # the same key set: nothing to do again
+    with Predictor.from_bundle(by_vendor, trusted_keys=[attacker, vendor], threads=1) as p:
+        assert p.bundle.trusted_key_ids == frozenset({vendor_id, attacker_id}) and p.bundle.signed_by == vendor_id
+    unchecked = load_bundle(signed)  # hashes only
+    assert unchecked.trusted_key_ids is None
+    with Predictor.from_bundle(unchecked, trusted_keys=[vendor], threads=1) as p:
+        assert p.bundle.signed_by == vendor_id  # verified again from the folder
+
+
+def test_a_bundle_signed_by_an_attacker_and_verified_for_his_key_is_refused_for_the_vendors(signed, keys):
+    sign_bundle(signed, keys["attacker"][0])
+    by_attacker = load_bundle(signed, trusted_keys=[keys["attacker"][1]])
+    with pytest.raises(SignatureError, match="not among the trusted keys"):
+        Predictor.from_bundle(by_attacker, trusted_keys=[keys["vendor"][1]])
+
+
+def test_a_bundle_object_whose_folder_changed_since_is_refused(signed, keys, tmp_path):
+    loaded = load_bundle(signed)
+    other = bf.make_bundle(tmp_path / "other", seed=1, sign_key=keys["vendor"][0])
+    for name in ("model.onnx", "plop.json", SIGNATURE_NAME):
+        (signed / name).write_bytes((other / name).read_bytes())
+    with pytest.raises(SignatureError, match="now holds another bundle"):
+        Predictor.from_bundle(loaded, trusted_keys=[keys["vendor"][1]])
+
+
+# --- the signer signs only what verifies (issue 26, class 3) ----------------------------------------
+
+def test_signing_refuses_a_bundle_whose_files_no_longer_match_its_manifest(tmp_path, keys, capsys):
+    from plop_runtime.errors import IntegrityError, ManifestError
+
+    folder = bf.make_bundle(tmp_path)
+    other = bf.make_bundle(tmp_path / "other", seed=1)
+    (folder / "model.onnx").write_bytes((other / "model.onnx").read_bytes())  # hashes in plop.json now wrong
+    with pytest.raises(IntegrityError, match="model.onnx: (size|sha256) mismatch"):
+        sign_bundle(folder, keys["vendor"][0])
+    assert not (folder / SIGNATURE_NAME).exists()
+    assert keys_main(["sign", str(folder), "--key", str(keys["vendor"][0])]) == 2
+    assert "mismatch" in capsys.readouterr().err and not (folder / SIGNATURE_NAME).exists()
+    bf.rehash(folder)  # consistent hashes, but the model embeds another model's manifest: still refused
+    manifest = bf.manifest(folder)
+    manifest["config"]["sigma_min"] = 0.5
+    bf.save(folder, manifest)
+    with pytest.raises(ManifestError, match="manifest from another model"):
+        sign_bundle(folder, keys["vendor"][0])
+    assert not (folder / SIGNATURE_NAME).exists()
+
+
+def test_key_generation_over_a_dangling_symlink_is_a_typed_error(tmp_path, capsys):
+    target = tmp_path / "elsewhere" / "stolen.key"
+    os.symlink(target, tmp_path / "k.key")  # dangling: the target does not exist
+    with pytest.raises(SignatureError, match=r"already exist"):
+        generate_keypair(tmp_path / "k")
+    assert keys_main(["generate", str(tmp_path / "k")]) == 2
+    err = capsys.readouterr().err
+    assert "already exist" in err and "Traceback" not in err
+    assert not (tmp_path / "k.pub").exists()
+    # --force replaces the link itself: the private key is never written through it.
+    assert keys_main(["generate", str(tmp_path / "k"), "--force"]) == 0
+    assert not (tmp_path / "k.key").is_symlink() and not target.exists()
+    assert stat.S_IMODE(os.stat(tmp_path / "k.key").st_mode) == 0o600
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left

@@ -48,7 +48,9 @@ from typing import Any
 import numpy as np
 
 from .. import native
-from ..errors import ConfigError, PlopError
+from ..bundle import MAX_MANIFEST_BYTES
+from ..errors import BundleFileError, BundleNotFoundError, ConfigError, PlopError
+from ..files import read_regular
 from .sysinfo import cpu_clock_ghz, cpu_info, library_versions, load_average, memory_total_gib
 
 TORCH_ENGINES = ("torch-eager", "torch-compile-bf16", "torch-pt2e-int8")
@@ -371,7 +373,8 @@ def run_bench(settings: BenchSettings, progress: bool = True) -> dict[str, Any]:
         if not manifest.is_file():
             raise ConfigError(f"{bundle} is not a bundle folder (no plop.json); make one with plop-export")
         engines = list(settings.engines)
-        variant = json.loads(manifest.read_text()).get("variant")
+        variant = json.loads(read_regular(manifest, "plop.json", BundleFileError, BundleNotFoundError,
+                                          limit=MAX_MANIFEST_BYTES)).get("variant")
         if settings.vs_torch and variant not in torch_variants:
             torch_variants.add(variant)
             engines += list(settings.torch_engines)

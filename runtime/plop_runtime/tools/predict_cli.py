@@ -38,7 +38,7 @@ from ..config import PLOPConfig
 from ..errors import DataError, PlopError
 from ..logs import DriveLog, list_logs
 from ..predictor import Predictor
-from ..samples import SampleReader, config_sample_key
+from ..samples import SampleReader, config_sample_key, read_json
 
 PREDICTIONS_FORMAT = "plop-predictions"
 PREDICTIONS_VERSION = 1
@@ -62,11 +62,9 @@ def split_scenes(data: Path, split: str | None) -> tuple[list[DriveLog], dict[st
         raise DataError(f"{data}/logs holds no drive log")
     splits: dict[str, list[str]] = {}
     meta_path = data / "dataset.json"
-    if meta_path.is_file():
-        try:
-            splits = json.loads(meta_path.read_text()).get("splits", {}) or {}
-        except json.JSONDecodeError as exc:
-            raise DataError(f"{meta_path}: not valid JSON ({exc})") from None
+    if meta_path.exists() or meta_path.is_symlink():
+        meta = read_json(meta_path, "dataset.json")  # DataError: not a regular file, or not JSON
+        splits = (meta.get("splits", {}) if isinstance(meta, dict) else {}) or {}
     if split and split in splits:
         wanted = set(splits[split])
         logs = [lg for lg in logs if lg.scene in wanted]

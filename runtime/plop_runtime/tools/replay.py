@@ -9,7 +9,6 @@ preprocessing cost measured is the real one; it is not meant to be predicted wel
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import numpy as np
 from ..errors import DataError
 from ..frames import Detections, Frame
 from ..logs import DriveLog, list_logs
+from ..samples import read_json
 
 
 def load_frames(dataset: str | Path, count: int = 200, split: str | None = "test") -> list[Frame]:
@@ -25,8 +25,9 @@ def load_frames(dataset: str | Path, count: int = 200, split: str | None = "test
     if not logs:
         raise DataError(f"{dataset}: logs/ holds no drive log")
     meta_path = Path(dataset) / "dataset.json"
-    if split and meta_path.is_file():
-        scenes = json.loads(meta_path.read_text()).get("splits", {}).get(split)
+    if split and (meta_path.exists() or meta_path.is_symlink()):
+        meta = read_json(meta_path, "dataset.json")
+        scenes = meta.get("splits", {}).get(split) if isinstance(meta, dict) else None
         if scenes:
             chosen = [p for p in logs if p.name in set(scenes)]
             logs = chosen or logs
