@@ -26,7 +26,8 @@ from plop_runtime.image import resize_labels
 from plop_runtime.logs import DriveLog, list_logs
 from plop_runtime.samples import SPLITS, SampleWriter, config_sample_key
 from plop_runtime.stream import InputBuilder
-from plop_runtime.tracks import TrackFrame, clean_detections, next_tick
+from plop_runtime.samples import read_json
+from plop_runtime.tracks import TrackFrame, clean_detections, log_ticks
 
 log = logging.getLogger(__name__)
 
@@ -56,11 +57,15 @@ def split_scenes(scenes: list[str], fractions: tuple[float, float, float], seed:
     return {split: sorted(order[bounds[k]: bounds[k + 1]]) for k, split in enumerate(SPLITS)}
 
 
-def _log_ticks(timestamps: np.ndarray, dt: float) -> np.ndarray:
-    """Tick of every frame of a log, by the same rule as InputBuilder.push."""
-    ticks = np.zeros(len(timestamps), np.int64)
-    for i in range(1, len(timestamps)):
-        ticks[i] = next_tick(int(ticks[i - 1]), float(timestamps[i - 1]), float(timestamps[i]), dt)
+def _log_ticks(drive_log: DriveLog, config: PLOPConfig) -> np.ndarray:
+    """Tick of every frame of a log, by the same rule as InputBuilder.push. Samples are built from
+    logs on the 10 Hz grid only (futures are looked up by tick): DataError for one that is not."""
+    ticks, on_grid = log_ticks(drive_log.timestamp, config.dt, max(config.bev_frames, config.ego_past, config.nbr_past))
+    if not on_grid.all():
+        bad = np.flatnonzero(~on_grid)
+        raise DataError(f"{drive_log.folder}: frames {bad[:5].tolist()} are off the {1 / config.dt:g} Hz grid "
+                        f"(faster than {1 / config.dt:g} Hz or more than 45 ms off a tick); resample or decimate the "
+                        f"log to {1 / config.dt:g} Hz before building samples from it")
     return ticks
 
 
@@ -74,7 +79,7 @@ def scene_samples(drive_log: DriveLog, config: PLOPConfig, stride: int) -> Itera
         raise ConfigError(f"stride must be >= 1, got {stride}")
     cfg = config
     n_frames = drive_log.num_frames
-    ticks = _log_ticks(drive_log.timestamp, cfg.dt)
+    ticks = _log_ticks(drive_log, cfg)
     first = max(cfg.bev_frames, cfg.ego_past) - 1
     eligible = [i for i in range(first, n_frames) if ticks[-1] >= ticks[i] + cfg.horizon]
     chosen = set(eligible[::stride])
@@ -176,11 +181,10 @@ def build_samples(dataset: str | Path, config: PLOPConfig | str, *, stride: int 
 
     meta_path = dataset / "dataset.json"
     meta = {}
-    if meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise DataError(f"{meta_path}: not valid JSON ({exc}); delete it to rebuild") from None
+    if meta_path.exists() or meta_path.is_symlink():
+        meta = read_json(meta_path, "dataset.json")  # a regular file only: DataError otherwise (delete it to rebuild)
+        if not isinstance(meta, dict):
+            raise DataError(f"{meta_path}: expected a JSON object; delete it to rebuild")
     sources = sorted({str(lg.meta.get("source", "unknown")) for lg in logs.values()})
     meta.update(format=DATASET_FORMAT, version=DATASET_VERSION, source=sources[0] if len(sources) == 1 else sources,
                 scenes=scenes, splits=assignment)

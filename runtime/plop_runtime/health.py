@@ -13,6 +13,12 @@ Every flag has a severity, and ``HealthReport.ok`` means "safe to use as it is":
 :data:`FLAGS` is the table of every flag, its severity and what it means; the README lists it.
 ``counters`` holds the numbers behind the flags; timings are wall-clock milliseconds;
 ``overrun`` is True (a degraded flag) when the tick took longer than ``deadline_ms``.
+
+Frame timing (plop_runtime.tracks): a frame is snapped to its nearest 10 Hz tick (tolerance: any
+offset up to +-50 ms) when that tick is free (``timestamp_jitter`` when the snap exceeds 10 ms); a
+stream off the grid (a frame on a tick already taken: faster than 10 Hz, an extra frame) is
+resampled onto the grid from the true timestamps (``frames_resampled``, info); frames closer than
+10 ms are refused (FrameRateError).
 """
 
 from __future__ import annotations
@@ -39,6 +45,14 @@ FLAGS: dict[str, tuple[str, str]] = {
     "warmup": (DEGRADED, "fewer than config.bev_frames frames since the start, a reset or a pose glitch"),
     "pose_glitch": (DEGRADED, "the ego pose step implied an impossible speed, acceleration or yaw rate: the "
                               "history was reset and this frame starts a new one"),
+    "timestamp_jitter": (DEGRADED, "frames of the last 2 s had timestamps off the 10 Hz grid by more than 10 ms "
+                                   "(tracks.JITTER_FLAG) and up to 50 ms (tracks.SNAP_TOLERANCE): they were snapped "
+                                   "to the nearest tick; or, resampled, the frame intervals were irregular by more "
+                                   "than 10 ms"),
+    "frames_resampled": (INFO, "the stream is off the 10 Hz grid (a frame on a tick already taken: faster than 10 "
+                               "Hz, or an extra frame): the last 2 s were resampled onto the grid ending at this "
+                               "frame (poses and tracks interpolated, each BEV slot the nearest sweep within 50 ms); "
+                               "the counter is the number of steps interpolated"),
     "overrun": (DEGRADED, "the tick took longer than deadline_ms"),
     "nbr_output_invalid": (DEGRADED, "neighbours whose engine outputs failed the output checks were dropped from "
                                      "Prediction.neighbours"),

@@ -67,22 +67,34 @@ class PoseMonitor:
         self._pose: np.ndarray | None = None
         self._time: float | None = None
         self._velocity: np.ndarray | None = None  # (2,) m/s, world frame, of the last step
+        self._base: str | None = None  # time base of the last step (see check)
 
-    def _step(self, pose: np.ndarray, time: float) -> tuple[float, np.ndarray, float] | None:
+    def _step(self, pose: np.ndarray, time: float, elapsed: float | None) -> tuple[float, np.ndarray, float, bool] | None:
+        """(elapsed, velocity, yaw rate, short) of the step to ``pose``; None for the first pose."""
         if self._pose is None or self._time is None:
             return None
-        # Frames closer than half a tick (clock jitter) are judged as half a tick apart.
-        elapsed = max(time - self._time, 0.5 * self.dt)
+        elapsed = time - self._time if elapsed is None else elapsed
+        # Frames closer than half a tick are judged as half a tick apart (speed and yaw rate err on the
+        # lenient side), and such a short step is too short to measure an acceleration on: a jittering
+        # clock or a fast stream would fake one.
+        short = elapsed < 0.5 * self.dt
+        elapsed = max(elapsed, 0.5 * self.dt)
         velocity = (pose[:2] - self._pose[:2]) / elapsed
         yaw_rate = abs(wrap_angle(float(pose[2] - self._pose[2]))) / elapsed
-        return elapsed, velocity, yaw_rate
+        return elapsed, velocity, yaw_rate, short
 
-    def check(self, pose: np.ndarray, time: float) -> str | None:
-        """Why the step to ``pose`` at ``time`` is implausible, or None when it is plausible."""
-        step = self._step(pose, time)
+    def check(self, pose: np.ndarray, time: float, elapsed: float | None = None, base: str = "raw") -> str | None:
+        """Why the step to ``pose`` at ``time`` is implausible, or None when it is plausible.
+
+        elapsed: the step's duration, s (default the timestamp difference); the stream builder
+        gives whole ticks for a step between two frames snapped to the grid, so that a jittering
+        clock does not fake accelerations. base: what ``elapsed`` was measured in ("grid" or
+        "raw"); the acceleration is judged only between two steps measured the same way.
+        """
+        step = self._step(pose, time, elapsed)
         if step is None:
             return None
-        elapsed, velocity, yaw_rate = step
+        elapsed, velocity, yaw_rate, short = step
         lim = self.limits
         speed = float(np.hypot(*velocity))
         if speed > lim.max_speed:
@@ -91,16 +103,22 @@ class PoseMonitor:
         if yaw_rate > lim.max_yaw_rate:
             return (f"ego heading turned {math.degrees(yaw_rate * elapsed):.3g} deg in {elapsed:.3g} s "
                     f"({yaw_rate:.3g} rad/s > max_yaw_rate {lim.max_yaw_rate:g})")
-        if self._velocity is not None and elapsed <= 2.5 * self.dt:
+        if self._velocity is not None and not short and elapsed <= 2.5 * self.dt and base == self._base:
             accel = float(np.hypot(*(velocity - self._velocity))) / elapsed
             if accel > lim.max_accel:
                 return (f"ego velocity changed by {accel * elapsed:.3g} m/s in {elapsed:.3g} s ({accel:.3g} m/s^2 > "
                         f"max_accel {lim.max_accel:g})")
         return None
 
-    def accept(self, pose: np.ndarray, time: float, glitch: bool) -> None:
-        """Record ``pose`` as the newest; after a glitch it starts a new history (no velocity yet)."""
-        step = None if glitch else self._step(pose, time)
-        self._velocity = None if step is None or step[0] > 2.5 * self.dt else step[1]
+    def accept(self, pose: np.ndarray, time: float, glitch: bool, elapsed: float | None = None,
+               base: str = "raw") -> None:
+        """Record ``pose`` as the newest; after a glitch it starts a new history (no velocity yet).
+
+        A short step (under half a tick) keeps the velocity of the step before it for the next
+        acceleration check."""
+        step = None if glitch else self._step(pose, time, elapsed)
+        if step is None or not step[3]:
+            self._velocity = None if step is None or step[0] > 2.5 * self.dt else step[1]
+            self._base = base
         self._pose = np.array(pose, np.float64)
         self._time = float(time)

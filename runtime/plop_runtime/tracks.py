@@ -1,11 +1,21 @@
 """Track histories and their encodings, the one implementation training and the vehicle share.
 
-Frames are placed on an integer *tick* grid (one tick = config.dt): a frame arriving k*dt after
-the previous one (rounded) is k ticks later, so a lost frame leaves a hole instead of squeezing
-the history. A frame less than MIN_FRAME_GAP * dt (60 ms at 10 Hz) after the previous one is
-refused (:class:`FrameRateError`):
-a faster stream (20 Hz, or duplicated frames) must be decimated to the model's rate by the caller,
-since treating it as 10 Hz would halve every velocity the model sees. Windows are always the last L ticks ending at the current tick:
+Frames are placed on an integer *tick* grid (one tick = config.dt) by :class:`GridClock`. A frame
+is snapped to its nearest grid tick (:data:`SNAP_TOLERANCE`: any offset up to half a step, 50 ms
+at 10 Hz) when that tick is still free: it is *on the grid*. A 10 Hz stream whose clock jitters
+by +-40 ms thus keeps exactly its 10 Hz ticks (snaps above :data:`JITTER_FLAG`, 10 ms, are
+flagged ``timestamp_jitter``), and a lost frame leaves a hole instead of squeezing the history.
+The grid follows the stream's clock (its phase is the mean offset of the last 64 frames snapped
+within 40 ms of their tick), so a slowly drifting clock never skips a tick and a jittering one
+barely moves the grid (its phase is uncertain in the first frames: there a jittering frame can
+land on a taken tick, and that window is resampled). A frame whose nearest tick is already taken (a stream
+faster than the grid: 15 Hz, 20 Hz, a duplicated frame) is *off the grid*: while one is in the
+history, :class:`plop_runtime.stream.InputBuilder` resamples the history onto the grid ending at
+the newest frame from the true timestamps (see there). Frames less than :data:`MIN_FRAME_GAP`
+model steps apart (a stream above 100 Hz) are refused (:class:`FrameRateError`): decimate such a
+stream first. A stream slower than the grid (below 10 Hz) stays on it, with holes where no frame
+fell and jitter flags where frames fell far from a tick. Windows are always the last L ticks
+ending at the current tick:
 
 - ego past: (P, 2) ego positions at ticks tc-P+1 .. tc, in the current ego frame (last row 0, 0);
 - neighbour past: (Pn, 2) per selected track id, box centres at ticks tc-Pn+1 .. tc, in the current
@@ -21,6 +31,8 @@ seen are counted as gaps; steps before it are warm-up (flagged separately, not c
 
 from __future__ import annotations
 
+import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,23 +45,99 @@ from .frames import Detections
 from .geometry import ego_to_world, world_to_ego
 
 
-# Shortest accepted gap between frames, in model steps: a 20 Hz stream (0.5) is below it, a 10 Hz
-# clock jittering by up to 40 ms is above it.
-MIN_FRAME_GAP = 0.6
+# Frame timing, in model steps (dt).
+SNAP_TOLERANCE = 0.5  # a frame is snapped to its nearest grid tick (any offset up to half a step) if that tick is free
+JITTER_FLAG = 0.1  # snaps larger than this are flagged timestamp_jitter
+MIN_FRAME_GAP = 0.1  # frames closer together are refused (FrameRateError): a stream above 10x the model rate
+INTERP_SPAN = 1.5  # resampling interpolates between frames at most this far apart (else the step is a gap)
+PHASE_FRAMES = 64  # the grid's phase is the mean offset of the last this many frames snapped to it...
+PHASE_TRIM = 0.4  # ...that were within this of their tick (a frame snapped to a wrong tick is not counted)
 
 
-def next_tick(tick: int, previous_time: float, time: float, dt: float) -> int:
-    """Tick of a frame at ``time`` following one at ``previous_time`` with tick ``tick``.
+@dataclass(frozen=True)
+class Placement:
+    """Where :class:`GridClock` puts one frame.
 
-    The gap is rounded to whole ticks locally (not from the first frame), so a slowly drifting
-    clock never skips a tick. A gap under MIN_FRAME_GAP * dt raises :class:`FrameRateError`.
+    tick: the frame's grid tick (for a frame off the grid, the previous frame's tick).
+    on_grid: snapped to ``tick``. residual: timestamp minus the grid time of ``tick``, seconds.
+    anchor: the grid restarts at this frame (the first frame, or a jump longer than the history).
     """
-    gap = (time - previous_time) / dt
-    if gap < MIN_FRAME_GAP:
-        raise FrameRateError(f"frame at t={time:.6f} s is {time - previous_time:.4f} s after the previous one, less "
-                             f"than {MIN_FRAME_GAP:g} of the model's step ({dt} s): the stream is faster than {1 / dt:g} Hz. "
-                             f"Decimate it to {1 / dt:g} Hz before step() (skip frames closer than {MIN_FRAME_GAP * dt:g} s)")
-    return tick + max(1, int(round(gap)))
+
+    tick: int
+    on_grid: bool
+    residual: float
+    anchor: bool = False
+
+
+class GridClock:
+    """Places frame timestamps on the model's tick grid (see the module docstring).
+
+    dt: the model step, s. max_gap: ticks; a longer gap between two frames restarts the grid
+    (every history window is empty after it anyway). :meth:`place` has no side effect (a frame
+    refused later leaves the clock as it was); :meth:`accept` records a placed frame.
+    """
+
+    def __init__(self, dt: float, max_gap: int) -> None:
+        self.dt = float(dt)
+        self.max_gap = int(max_gap)
+        self.reset()
+
+    def reset(self) -> None:
+        self._time: float | None = None  # timestamp of the last frame
+        self._tick = -1  # tick of the last frame
+        self._anchor, self._anchor_tick = 0.0, 0  # nominal grid: tick k at anchor + (k - anchor_tick) * dt
+        self._offsets: deque[float] = deque(maxlen=PHASE_FRAMES)  # on-grid frames' offsets from the nominal grid
+        self._phase = 0.0  # their mean: the grid is the nominal one shifted by this
+
+    def grid_time(self, tick: int) -> float:
+        """The time of ``tick`` on the current grid, s."""
+        return self._anchor + (tick - self._anchor_tick) * self.dt + self._phase
+
+    def place(self, t: float) -> Placement:
+        """Where a frame at ``t`` (after the last one) goes. FrameRateError when it is too close."""
+        if self._time is None:
+            return Placement(0, True, 0.0, anchor=True)
+        dt = self.dt
+        gap = (t - self._time) / dt
+        if gap < MIN_FRAME_GAP:
+            raise FrameRateError(f"frame at t={t:.6f} s is {t - self._time:.4f} s after the previous one, less than "
+                                 f"{MIN_FRAME_GAP:g} of the model's step ({dt} s): the stream is faster than "
+                                 f"{1 / (MIN_FRAME_GAP * dt):g} Hz. Decimate it before step() (at most "
+                                 f"{1 / (MIN_FRAME_GAP * dt):g} Hz; any rate up to that is resampled to {1 / dt:g} Hz)")
+        if gap > self.max_gap:
+            # Longer than every history window: all history is forgotten either way. Capping the
+            # step keeps ticks small when the clock jumps (nanoseconds given as seconds, say),
+            # where the true count would overflow int64 or be infinite.
+            return Placement(self._tick + self.max_gap + 1, True, 0.0, anchor=True)
+        k = self._anchor_tick + int(round((t - self._anchor - self._phase) / dt))  # the nearest grid tick
+        residual = t - self.grid_time(k)  # |residual| <= SNAP_TOLERANCE * dt
+        if k > self._tick:
+            return Placement(k, True, residual)
+        return Placement(self._tick, False, residual)  # its tick is taken: the stream is faster than the grid
+
+    def accept(self, t: float, placement: Placement) -> None:
+        if placement.anchor:
+            self._anchor, self._anchor_tick, self._phase = float(t), placement.tick, 0.0
+            self._offsets.clear()
+        if placement.on_grid and abs(placement.residual) <= PHASE_TRIM * self.dt:
+            # Frames far from their tick are left out: one snapped to the wrong tick (possible while
+            # the phase is uncertain, in the first frames of a jittering stream) would pull the grid
+            # by a whole step's share.
+            self._offsets.append(float(t) - self._anchor - (placement.tick - self._anchor_tick) * self.dt)
+            self._phase = math.fsum(self._offsets) / len(self._offsets)
+        self._tick, self._time = placement.tick, float(t)
+
+
+def log_ticks(timestamps: np.ndarray, dt: float, max_gap: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ticks (F,) int64 and on-grid flags (F,) bool of a log's frames, by InputBuilder's rule (GridClock)."""
+    clock = GridClock(dt, max_gap)
+    ticks = np.zeros(len(timestamps), np.int64)
+    on_grid = np.zeros(len(timestamps), bool)
+    for i, t in enumerate(np.asarray(timestamps, np.float64).tolist()):
+        placement = clock.place(t)
+        clock.accept(t, placement)
+        ticks[i], on_grid[i] = placement.tick, placement.on_grid
+    return ticks, on_grid
 
 
 def clean_detections(detections: Detections) -> tuple[Detections, int, int]:

@@ -24,6 +24,7 @@ from hypothesis.extra import numpy as hnp
 
 from plop_runtime import Predictor
 from plop_runtime.errors import CommandError, FrameRateError, InputError, PlopError, TimestampError
+from plop_runtime.tracks import MIN_FRAME_GAP
 from plop_runtime.frames import Detections, Frame
 from plop_runtime.stream import InputBuilder
 
@@ -299,8 +300,8 @@ def test_timestamps_equal_backwards_and_large_gaps(gaps, start):
         frame = Frame(t_new, np.array([0.8 * i, 0.0, 0.0]), base.lidar, base.detections, base.image)
         try:
             builder.push(frame)
-        except FrameRateError as exc:  # faster than 10 Hz: refused by design (tracks.next_tick)
-            assert accepted is not None and 0 < t_new - accepted < 0.6 * builder.config.dt, str(exc)
+        except FrameRateError as exc:  # faster than 100 Hz: refused by design (tracks.GridClock)
+            assert accepted is not None and 0 < t_new - accepted < MIN_FRAME_GAP * builder.config.dt, str(exc)
             continue
         except TimestampError as exc:
             assert accepted is not None and not t_new > accepted, f"refused a newer frame: {exc}"

@@ -14,7 +14,7 @@ from plop_runtime.frames import Detections
 from plop_runtime.image import normalise_image, preprocess_image, resize_image, resize_labels
 from plop_runtime.samples import SampleReader, SampleWriter, sample_fields
 from plop_runtime.tracks import (TrackFrame, clean_detections, encode_ego_past, encode_nbr_past, fill_gaps,
-                                 next_tick, select_neighbours)
+                                 select_neighbours)
 
 CFG = PLOPConfig.preset("tiny")
 SMALL = CFG.replace(image_height=32, image_width=32)
@@ -161,7 +161,7 @@ def test_labels_resize_nearest():
 
 # Tracks.
 
-# next_tick and fill_gaps: tests/runtime/test_tracks.py
+# Frame timing (GridClock) and fill_gaps: tests/runtime/test_tracks.py
 
 
 def test_clean_detections_drops_invalid_and_duplicates():

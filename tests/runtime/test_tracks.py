@@ -9,21 +9,50 @@ from plop_runtime.config import PLOPConfig
 
 from plop_runtime.errors import FrameRateError, TimestampError
 from plop_runtime.metrics import constant_velocity
-from plop_runtime.tracks import TrackFrame, encode_nbr_past, fill_gaps, next_tick
+from plop_runtime.tracks import TrackFrame, encode_nbr_past, fill_gaps, log_ticks
 from plop_runtime.frames import Detections
 
 
-def test_next_tick_rounds_locally():
-    assert next_tick(4, 1.0, 1.1, 0.1) == 5
-    assert next_tick(4, 1.0, 1.31, 0.1) == 7  # two frames lost
-    assert next_tick(4, 1.0, 1.065, 0.1) == 5  # a jittered 10 Hz frame still advances by one
+def _ticks(times, dt=0.1, max_gap=20):
+    ticks, on_grid = log_ticks(np.asarray(times, np.float64), dt, max_gap)
+    return ticks.tolist(), on_grid.tolist()
 
 
-@pytest.mark.parametrize("gap", [0.05, 0.001, 0.0499])
-def test_a_stream_faster_than_10hz_is_refused(gap):
-    # A 20 Hz stream (or frames 1 ms apart) must not be read as 10 Hz: that halves every velocity.
-    with pytest.raises(FrameRateError, match=r"faster than 10 Hz.*Decimate it to 10 Hz"):
-        next_tick(4, 1.0, 1.0 + gap, 0.1)
+def test_grid_ticks_of_a_10hz_stream_with_lost_and_jittered_frames():
+    assert _ticks([1.0, 1.1, 1.2]) == ([0, 1, 2], [True] * 3)
+    assert _ticks([1.0, 1.1, 1.41]) == ([0, 1, 4], [True] * 3)  # two frames lost: a hole
+    assert _ticks([1.0, 1.1, 1.2, 1.34, 1.36, 1.5]) == ([0, 1, 2, 3, 4, 5], [True] * 6)  # +-40 ms, 20 ms apart
+
+
+def test_a_10hz_clock_jittering_by_40ms_keeps_its_ticks_once_the_grid_has_settled():
+    # Uniform +-40 ms per frame: consecutive frames can be 20 ms or 180 ms apart. After the first
+    # second (the grid's phase is a mean over the frames seen) every frame keeps its own tick here;
+    # in general about one frame in 1500 lands on a taken tick (its jitter and the phase's error
+    # add up past 50 ms), and the builder resamples that window (tests/runtime/test_frame_rates.py).
+    rng = np.random.default_rng(3)
+    times = 100.0 + 0.1 * np.arange(600) + rng.uniform(-0.04, 0.04, 600)
+    ticks, on_grid = _ticks(times)
+    assert ticks[10:] == list(range(ticks[10], ticks[10] + 590)) and all(on_grid[10:])
+    assert ticks == sorted(ticks)
+
+
+def test_a_drifting_10hz_clock_never_skips_a_tick():
+    times = 5.0 + np.arange(3000) * 0.1002  # 0.2 % slow: 60 ms behind the nominal grid after 300 frames
+    ticks, on_grid = _ticks(times)
+    assert ticks == list(range(3000)) and all(on_grid)
+
+
+@pytest.mark.parametrize("hz", [15.0, 20.0, 12.0])
+def test_frames_faster_than_10hz_are_off_the_grid(hz):
+    ticks, on_grid = _ticks(np.arange(60) / hz)
+    assert not all(on_grid)  # each 2 s window holds frames off the grid: the builder resamples it
+    assert ticks == sorted(ticks)
+
+
+@pytest.mark.parametrize("gap", [0.0099, 0.001])
+def test_a_stream_faster_than_100hz_is_refused(gap):
+    with pytest.raises(FrameRateError, match=r"faster than 100 Hz.*Decimate it"):
+        _ticks([1.0, 1.0 + gap])
     assert issubclass(FrameRateError, TimestampError)
 
 
