@@ -1,7 +1,9 @@
 """Hostile graphs: wrong output shapes are refused at load, wrong output values never come back healthy.
 
 Each case edits the exporter's graph (one more node after an output), keeps plop.json, and
-re-embeds and re-hashes it: a consistent bundle whose graph misbehaves.
+re-embeds and re-hashes it: a consistent bundle whose graph misbehaves. A graph that computes
+invalid values on every input (NaN weights) is refused at load by the probe inference; one that
+misbehaves only on real inputs (here: whenever the ego has moved) is caught at every tick.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import pytest
 
 import bundle_factory as bf
 from plop_runtime import Predictor
-from plop_runtime.errors import OutputContractError
+from plop_runtime.errors import OutputContractError, ProbeValueError
 from plop_runtime.tools.replay import procedural_drive
 
 HAS_OPENVINO = __import__("importlib").util.find_spec("openvino") is not None
@@ -69,7 +71,52 @@ def test_output_shapes_differing_from_the_manifest_are_refused_at_load(bundle, e
 
 
 def _scale(output: str, factor: float):
-    return lambda proto: bf.append_to_output(proto, output, "Mul", np.array(factor, np.float32))
+    """``output`` times ``factor`` whenever ego_past is not all zero (any real drive), unchanged on the
+    zero feeds of the load-time probe: a graph that passes the probe and misbehaves in the car."""
+    def edit(proto):
+        from onnx import helper, numpy_helper
+
+        inner = output + "_inner"
+        for node in proto.graph.node:
+            node.output[:] = [inner if o == output else o for o in node.output]
+            node.input[:] = [inner if i == output else i for i in node.input]
+        proto.graph.initializer.extend([numpy_helper.from_array(np.array(factor, np.float32), output + "_factor"),
+                                        numpy_helper.from_array(np.array(0.0, np.float32), output + "_zero")])
+        n = output + "_"
+        proto.graph.node.extend([
+            helper.make_node("Abs", ["ego_past"], [n + "abs"]),
+            helper.make_node("ReduceMax", [n + "abs"], [n + "max"], keepdims=0),
+            helper.make_node("Greater", [n + "max", n + "zero"], [n + "moving"]),
+            helper.make_node("Mul", [inner, n + "factor"], [n + "scaled"]),
+            helper.make_node("Where", [n + "moving", n + "scaled", inner], [output]),
+        ])
+        import onnx
+
+        onnx.checker.check_model(proto)
+    return edit
+
+
+def _nan_weights(proto):
+    """Every weight of the graph's largest float initializer set to NaN (re-hashed and re-embedded)."""
+    from onnx import numpy_helper
+
+    tensors = [t for t in proto.graph.initializer if t.data_type == 1]  # float32
+    biggest = max(tensors, key=lambda t: int(np.prod(t.dims)))
+    values = numpy_helper.to_array(biggest)
+    biggest.CopyFrom(numpy_helper.from_array(np.full_like(values, np.nan), biggest.name))
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_a_graph_computing_nan_is_refused_at_load(bundle, engine, tmp_path):
+    from plop_runtime.signing import generate_keypair, sign_bundle
+
+    bf.rewrite_graph(bundle, _nan_weights)
+    private, public = generate_keypair(tmp_path / "vendor")
+    sign_bundle(bundle, private)  # consistent and validly signed: only its values give it away
+    with pytest.raises(ProbeValueError, match=rf"{engine}: the probe inference at load gave invalid outputs "
+                                              r"\(ego: non-finite values in rows \[0\]"):
+        Predictor.from_bundle(bundle, engine=engine, trusted_keys=[public])
+    assert issubclass(ProbeValueError, OutputContractError)
 
 
 @pytest.mark.parametrize("output, factor, problem", [

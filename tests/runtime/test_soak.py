@@ -34,15 +34,39 @@ def test_process_stats_are_read():
     del blob
 
 
-def test_cycled_timestamps_always_increase():
+def test_cycled_laps_are_one_continuous_drive():
     from plop_runtime.tools.replay import procedural_drive
 
-    frames = procedural_drive(5, points=100, vehicles=2, image_size=(8, 8))
+    frames = procedural_drive(5, points=100, vehicles=2, image_size=(8, 8))  # 10 m/s along x
     out = list(cycled(frames, 17))
     times = np.array([f.timestamp for f in out])
     assert len(out) == 17 and np.all(np.diff(times) > 0)
     np.testing.assert_allclose(np.diff(times), 0.1, atol=1e-9)  # one drive without a gap at the wraps
-    assert out[5].ego_pose is frames[0].ego_pose  # the drive repeats
+    poses = np.array([f.ego_pose for f in out])
+    np.testing.assert_allclose(poses[:, 0], np.arange(17) * 1.0, atol=1e-9)  # carried on, never sent back
+    assert out[5].lidar is frames[0].lidar  # the drive's sensor data repeats
+    ids = [f.detections.track_id.tolist() for f in out]
+    assert ids[4] == [0, 1] and ids[5] == [2, 3] and ids[10] == [4, 5]  # each lap's vehicles are new tracks
+
+
+def test_lap_joins_raise_no_pose_glitch_where_the_drive_ends_faster_than_it_starts():
+    import dataclasses
+
+    from plop_runtime.config import PLOPConfig
+    from plop_runtime.stream import InputBuilder
+    from plop_runtime.tools.replay import procedural_drive
+
+    frames, pose = [], np.zeros(3)
+    for i, frame in enumerate(procedural_drive(30, points=100, vehicles=2, image_size=(8, 8))):
+        frames.append(dataclasses.replace(frame, ego_pose=pose.copy()))
+        speed = 2.0 + 12.0 * i / 29  # 2 -> 14 m/s while turning at 0.2 rad/s
+        pose += [speed * 0.1 * np.cos(pose[2]), speed * 0.1 * np.sin(pose[2]), 0.02]
+    builder = InputBuilder(PLOPConfig.preset("tiny"))
+    laps = list(cycled(frames, 400))
+    for frame in laps:
+        builder.push(frame)
+        assert builder.last_pose_glitch == "", (frame.timestamp, builder.last_pose_glitch)
+    assert len(laps) == 400 and builder.frames_seen == 400  # one history from start to end
 
 
 def test_short_soak_memory_bounded(folder):
@@ -52,10 +76,9 @@ def test_short_soak_memory_bounded(folder):
     assert s["steps"] == 300 and s["warmup_steps"] == 100 and s["frames_cycled"] == 40
     assert s["rss_growth_mb"] < 32, s  # a leak of 100 kB per tick would already be 20 MiB here
     assert s["fds_end"] <= s["fds_start"] and s["threads_end"] <= s["threads_start"], s
-    # Dropping the 2 vehicles beyond N = 10 is informational (not counted). The 40-frame loop puts the
-    # car back at its start at every wrap: a pose jump the runtime flags (pose_glitch) and answers with
-    # a new history (warm-up from that tick on, 19 ticks); 5 wraps fall after the warm-up.
-    assert s["degraded_flags"] == {"pose_glitch": 5, "warmup": 95} and s["degraded_ticks"] == 95
+    # Dropping the 2 vehicles beyond N = 10 is informational (not counted), and so are the new tracks
+    # of each lap. The laps are one drive (cycled): no pose_glitch at the 7 wraps, no warm-up again.
+    assert s["degraded_flags"] == {} and s["degraded_ticks"] == 0, s
     assert s["flat"] is (s["rss_growth_mb"] <= 16.0)
     print(f"\nshort soak: {s}")
 
@@ -113,3 +136,4 @@ def test_long_soak(folder):
     s = report["summary"]
     print(s)
     assert s["flat"], s
+    assert "pose_glitch" not in s["degraded_flags"], s  # the lap joins are no teleports

@@ -13,8 +13,11 @@ dynamic axes); subclasses implement :meth:`Runner.infer_impl` only and may assum
 The outputs are held to the manifest too: :meth:`Runner.activate` runs one probe inference on
 zero feeds (batch 1, one neighbour row) and refuses the graph with an
 :class:`~plop_runtime.errors.OutputContractError` when any output's name, dtype or shape differs
-from plop.json (a graph exported with another horizon, degree or mode count), and every
-:meth:`Runner.infer` checks the same on its result (a few microseconds).
+from plop.json (a graph exported with another horizon, degree or mode count), or with a
+:class:`~plop_runtime.errors.ProbeValueError` when the probe's values fail the per-tick output
+checks (NaN weights); every :meth:`Runner.infer` checks the shapes on its result (a few
+microseconds). An engine that fails inside ``infer_impl`` with its own exception type is
+reported as an :class:`~plop_runtime.errors.EngineError` (nothing else escapes ``infer``).
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..bundle import Bundle, IOSpec
-from ..errors import EngineError, FeedError, OutputContractError
+from ..errors import EngineError, FeedError, OutputContractError, PlopError, ProbeValueError
 
 # More intra-op threads than this is a configuration error, not a tuning choice: ONNX Runtime hung
 # with threads=1200 and crashed with larger counts. At least 64 so that a small container still
@@ -62,13 +65,16 @@ class Runner(ABC):
         """Build the engine session (idempotent) and check its outputs against the manifest. Returns self.
 
         Raises OutputContractError (and leaves the runner inactive) when the graph's outputs do
-        not have the names, dtypes and shapes plop.json declares.
+        not have the names, dtypes and shapes plop.json declares, and its subclass ProbeValueError
+        when the probe's values fail the output checks (a graph whose weights hold NaN).
         """
         if not self.is_active:
             self.activate_impl()
             try:
                 feeds = self.probe_feeds()
-                self.check_outputs(self.probe_impl(feeds), feeds, when="at load, on a probe inference")
+                outputs = self.probe_impl(feeds)
+                self.check_outputs(outputs, feeds, when="at load, on a probe inference")
+                self.check_probe_values(outputs)
             except BaseException:
                 self.deactivate_impl()
                 raise
@@ -99,7 +105,13 @@ class Runner(ABC):
         if check:
             self.check_feeds(feeds)
         start = time.perf_counter()
-        outputs = self.infer_impl(feeds)
+        try:
+            outputs = self.infer_impl(feeds)
+        except PlopError:
+            raise
+        except Exception as exc:  # an engine (or a wrapper around one) failing in its own way: typed here
+            raise EngineError(f"{self.name} inference failed: {type(exc).__name__}: {exc}; the streaming state is "
+                              f"unchanged by it, the next call may be tried") from exc
         self._last_time = time.perf_counter() - start
         self.check_outputs(outputs, feeds)
         return outputs
@@ -137,6 +149,35 @@ class Runner(ABC):
             raise OutputContractError(f"{self.name}: the graph's outputs do not match plop.json{' ' + when if when else ''}: "
                                       + "; ".join(problems) + "; the model was exported with another configuration "
                                       "than its manifest says: re-export the bundle")
+
+    def check_probe_values(self, outputs: Mapping[str, np.ndarray]) -> None:
+        """Raise ProbeValueError when the probe inference's values fail the per-tick output checks.
+
+        The probe feeds are zeros (a stationary ego, one masked neighbour row): a sound graph gives
+        finite coefficients, sigma > 0 and mixture weights summing to 1 there, like on any input;
+        a graph whose weights were rewritten to NaN (consistently re-hashed and even re-signed)
+        gives NaN on every input, and is refused here instead of returning invalid trajectories
+        at every tick. Segmentation logits must be finite.
+        """
+        from ..outputs import check_outputs
+
+        problems = []
+        for agent, prefix in (("ego", "ego_"), ("neighbour row", "nbr_")):
+            names = [prefix + part for part in ("coef", "sigma", "pi")]
+            if not all(n in outputs for n in names):
+                continue
+            coef, sigma, pi = (outputs[n] for n in names)
+            if agent != "ego":  # (B, N, ...) -> (B * N, ...)
+                coef, sigma, pi = (x.reshape((-1,) + x.shape[2:]) for x in (coef, sigma, pi))
+            _, found = check_outputs(np.ascontiguousarray(coef), np.ascontiguousarray(sigma), np.ascontiguousarray(pi))
+            problems += [f"{agent}: {p}" for p in found]
+        seg = outputs.get("seg_logits")
+        if seg is not None and not np.isfinite(seg).all():
+            problems.append(f"seg_logits: {int((~np.isfinite(seg)).sum())} non-finite values")
+        if problems:
+            raise ProbeValueError(f"{self.name}: the probe inference at load gave invalid outputs ("
+                                  + "; ".join(problems) + "); the graph computes no usable trajectory (weights "
+                                  "holding NaN or Inf?): refused. Re-export the bundle from a sound checkpoint")
 
     def last_inference_time(self) -> float | None:
         """Seconds the last :meth:`infer` spent in the engine (None before the first call)."""

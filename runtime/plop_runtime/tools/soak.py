@@ -3,8 +3,9 @@
 The vehicle calls ``Predictor.step(frame)`` at 10 Hz for hours; a leak of a few kilobytes per
 tick, a file descriptor or a thread left behind per call, or a latency that creeps up would only
 show after thousands of ticks. :func:`run_soak` replays a short drive (a dataset's drive log with
-``data``, else :func:`plop_runtime.tools.replay.procedural_drive` at camera and lidar sizes), cycling it
-with timestamps that keep increasing, through one Predictor as fast as it goes, and every
+``data``, else :func:`plop_runtime.tools.replay.procedural_drive` at camera and lidar sizes) lap
+after lap as one continuous drive (:func:`cycled`: poses carried on, no teleport at the wraps),
+through one Predictor as fast as it goes, and every
 ``report_every`` steps records the process's resident memory (RSS), open file descriptors, OS
 threads and the latency percentiles of that interval.
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import resource
 import sys
@@ -37,7 +39,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from ..errors import ConfigError, PlopError
-from ..frames import Frame
+from ..frames import Detections, Frame
 from .bench import latency_stats
 
 
@@ -103,21 +105,71 @@ def process_stats() -> dict[str, float | int | None]:
     return {"rss_mb": rss_mb, "fds": fds, "threads": threads}
 
 
-def cycled(frames: Sequence[Frame], steps: int) -> Iterator[Frame]:
-    """``steps`` frames replaying ``frames`` in a loop, timestamps always increasing.
+BRIDGE_ACCEL = 3.0  # m/s^2: the largest change of the ego's motion where one lap joins the next
 
-    Each pass is shifted by the drive's span plus one frame interval, so the runtime sees one long
-    drive whose ego teleports back at each wrap (valid input: no history gap, no error).
+
+def _delta(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose ``b`` in the body frame of pose ``a``: [forward, left, turn] (3,)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, math.atan2(math.sin(b[2] - a[2]), math.cos(b[2] - a[2]))])
+
+
+def _compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Pose ``a`` moved by ``d`` = [forward, left, turn] in its own body frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    yaw = a[2] + d[2]
+    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1], math.atan2(math.sin(yaw), math.cos(yaw))])
+
+
+def cycled(frames: Sequence[Frame], steps: int) -> Iterator[Frame]:
+    """``steps`` frames replaying ``frames`` lap after lap as one continuous drive.
+
+    The runtime must see a drive, not a car teleported back to its start at every wrap (that is a
+    ``pose_glitch`` and a reset history each lap): each lap is moved rigidly in the world so that it
+    starts where the previous one ended, and timestamps keep increasing at the drive's frame
+    interval. Where the ego's motion per frame at the drive's end differs from that at its start,
+    bridging frames (the last frame's sensor data again, the ego's motion blended from the one to
+    the other by at most BRIDGE_ACCEL) join the laps. Track ids are offset by lap, so the vehicles
+    of the new lap are new tracks rather than the old ones jumping.
     """
     if len(frames) < 2:
         raise ConfigError(f"a soak needs at least 2 frames to cycle, got {len(frames)}")
+    n = len(frames)
     t0 = float(frames[0].timestamp)
-    span = float(frames[-1].timestamp) - t0
-    step_dt = span / (len(frames) - 1)
-    for i in range(steps):
-        lap, k = divmod(i, len(frames))
-        frame = frames[k]
-        yield dataclasses.replace(frame, timestamp=float(frame.timestamp) + lap * (span + step_dt))
+    step_dt = (float(frames[-1].timestamp) - t0) / (n - 1)
+    poses = [np.asarray(f.ego_pose, np.float64) for f in frames]
+    first, last = _delta(poses[0], poses[1]), _delta(poses[-2], poses[-1])  # (3,) motion per frame
+    change = float(np.hypot(*(first[:2] - last[:2])))  # m per frame
+    joins = max(1, math.ceil(change / (BRIDGE_ACCEL * step_dt * step_dt)))  # transitions from lap end to lap start
+    id_stride = 1 + max((int(np.max(f.detections.track_id)) for f in frames if len(f.detections)), default=0)
+
+    def relabel(frame: Frame, lap: int, timestamp: float, pose: np.ndarray) -> Frame:
+        det = frame.detections
+        if lap and len(det):
+            det = Detections(np.asarray(det.track_id, np.int64) + lap * id_stride, det.cls, det.state, det.box)
+        return dataclasses.replace(frame, timestamp=timestamp, ego_pose=pose, detections=det)
+
+    emitted, lap, offset = 0, 0, 0.0
+    start = poses[0]  # where lap 0 starts: as recorded
+    while emitted < steps:
+        pose = start
+        for k, frame in enumerate(frames):
+            if emitted == steps:
+                return
+            pose = start if k == 0 else _compose(start, _delta(poses[0], poses[k]))
+            yield relabel(frame, lap, offset + float(frame.timestamp) - t0, pose)
+            emitted += 1
+        timestamp = offset + float(frames[-1].timestamp) - t0
+        for j in range(1, joins + 1):  # the last transition leads into the next lap's first frame
+            pose = _compose(pose, last + (first - last) * (j / joins))
+            timestamp += step_dt
+            if j < joins:
+                if emitted == steps:
+                    return
+                yield relabel(frames[-1], lap, timestamp, pose)
+                emitted += 1
+        lap, offset, start = lap + 1, timestamp, pose
 
 
 def _load(settings: SoakSettings) -> list[Frame]:
