@@ -14,8 +14,9 @@ Every flag has a severity, and ``HealthReport.ok`` means "safe to use as it is":
 ``counters`` holds the numbers behind the flags; timings are wall-clock milliseconds;
 ``overrun`` is True (a degraded flag) when the tick took longer than ``deadline_ms``.
 
-Frame timing (plop_runtime.tracks): a frame is snapped to its nearest 10 Hz tick (tolerance: any
-offset up to +-50 ms) when that tick is free (``timestamp_jitter`` when the snap exceeds 10 ms); a
+Frame timing (plop_runtime.tracks): a frame is snapped to the 10 Hz tick after the previous frame's
+when within +-60 ms of it, else to its nearest tick (+-50 ms) when that one is free (the tolerance;
+``timestamp_jitter`` when the snap exceeds 10 ms); a
 stream off the grid (a frame on a tick already taken: faster than 10 Hz, an extra frame) is
 resampled onto the grid from the true timestamps (``frames_resampled``, info); frames closer than
 10 ms are refused (FrameRateError).
@@ -46,9 +47,9 @@ FLAGS: dict[str, tuple[str, str]] = {
     "pose_glitch": (DEGRADED, "the ego pose step implied an impossible speed, acceleration or yaw rate: the "
                               "history was reset and this frame starts a new one"),
     "timestamp_jitter": (DEGRADED, "frames of the last 2 s had timestamps off the 10 Hz grid by more than 10 ms "
-                                   "(tracks.JITTER_FLAG) and up to 50 ms (tracks.SNAP_TOLERANCE): they were snapped "
-                                   "to the nearest tick; or, resampled, the frame intervals were irregular by more "
-                                   "than 10 ms"),
+                                   "(tracks.JITTER_FLAG) and up to the tolerance (60 ms from the next tick, 50 ms from the "
+                                   "nearest: tracks.NEXT_TICK_TOLERANCE, SNAP_TOLERANCE): they were snapped to it; "
+                                   "or, resampled, the frame intervals were irregular by more than 10 ms"),
     "frames_resampled": (INFO, "the stream is off the 10 Hz grid (a frame on a tick already taken: faster than 10 "
                                "Hz, or an extra frame): the last 2 s were resampled onto the grid ending at this "
                                "frame (poses and tracks interpolated, each BEV slot the nearest sweep within 50 ms); "

@@ -28,10 +28,10 @@ from .bev import FrameCells, SweepStats, frame_cells, render_stack
 from .config import PLOPConfig
 from .errors import InputError, TimestampError
 from .frames import Frame, checked_frame
+from .geometry import world_to_ego
 from .health import DEGRADED, INFO, classify
 from .image import COLOR_ORDERS, normalise_image, resize_image
 from .plausibility import PoseLimits, PoseMonitor
-from .geometry import world_to_ego
 from .tracks import (INTERP_SPAN, JITTER_FLAG, GridClock, TrackFrame, clean_detections, encode_ego_past,
                      encode_nbr_past, select_neighbours)
 
@@ -161,10 +161,10 @@ class InputBuilder:
     """Streaming state shared by training and the vehicle: push frames at 10 Hz, build feeds.
 
     Frames are placed on the model's tick grid by :class:`plop_runtime.tracks.GridClock`. While
-    every frame of the history window is on the grid (a 10 Hz stream, jittering by up to 50 ms,
+    every frame of the history window is on the grid (a 10 Hz stream, jittering within the tolerance,
     with or without lost frames), the history is kept by tick: each frame is snapped to its tick,
-    exactly as at 10 Hz. While a frame off the grid is in the window (a 15 or 20 Hz stream, a
-    duplicated frame, a clock that moved), the window is **resampled** onto the grid that ends at
+    exactly as at 10 Hz. While a frame off the grid is in the window (a 15 or 20 Hz stream, an
+    extra frame between two ticks), the window is **resampled** onto the grid that ends at
     the newest frame, from the frames' true timestamps: ego poses and each track's position are
     interpolated linearly between the two frames around each step (at most
     ``tracks.INTERP_SPAN`` steps apart, else the step is a gap), and each BEV slot takes the sweep

@@ -1,17 +1,19 @@
 """Track histories and their encodings, the one implementation training and the vehicle share.
 
-Frames are placed on an integer *tick* grid (one tick = config.dt) by :class:`GridClock`. A frame
-is snapped to its nearest grid tick (:data:`SNAP_TOLERANCE`: any offset up to half a step, 50 ms
-at 10 Hz) when that tick is still free: it is *on the grid*. A 10 Hz stream whose clock jitters
-by +-40 ms thus keeps exactly its 10 Hz ticks (snaps above :data:`JITTER_FLAG`, 10 ms, are
-flagged ``timestamp_jitter``), and a lost frame leaves a hole instead of squeezing the history.
-The grid follows the stream's clock (its phase is the mean offset of the last 64 frames snapped
-within 40 ms of their tick), so a slowly drifting clock never skips a tick and a jittering one
-barely moves the grid (its phase is uncertain in the first frames: there a jittering frame can
-land on a taken tick, and that window is resampled). A frame whose nearest tick is already taken (a stream
-faster than the grid: 15 Hz, 20 Hz, a duplicated frame) is *off the grid*: while one is in the
-history, :class:`plop_runtime.stream.InputBuilder` resamples the history onto the grid ending at
-the newest frame from the true timestamps (see there). Frames less than :data:`MIN_FRAME_GAP`
+Frames are placed on an integer *tick* grid (one tick = config.dt) by :class:`GridClock`. The
+**tolerance**: a frame within :data:`NEXT_TICK_TOLERANCE` (60 ms at 10 Hz) of the tick after the
+previous frame's is snapped to that tick; any other frame to its nearest tick (at most half a
+step, 50 ms, away: :data:`SNAP_TOLERANCE`) when that tick is still free. Such a frame is *on the
+grid*. A 10 Hz stream whose clock jitters by +-40 ms thus keeps exactly its 10 Hz ticks (snaps
+above :data:`JITTER_FLAG`, 10 ms, are flagged ``timestamp_jitter``), and a lost frame leaves a
+hole instead of squeezing the history. The grid follows the stream's clock: its phase is the mean
+offset of the last 64 frames on it, those further than 45 ms from their median left out, so a
+slowly drifting clock never skips a tick and a jittering one barely moves the grid. The phase
+starts from the first frame's (jittered) time and settles over the next few seconds; until then
+a jittering frame can land on a tick already taken. A frame whose nearest tick is already taken
+(a stream faster than the grid: 15 Hz, 20 Hz, an extra frame) is *off the grid*: while one is in
+the history, :class:`plop_runtime.stream.InputBuilder` resamples the history onto the grid ending
+at the newest frame from the true timestamps (see there). Frames less than :data:`MIN_FRAME_GAP`
 model steps apart (a stream above 100 Hz) are refused (:class:`FrameRateError`): decimate such a
 stream first. A stream slower than the grid (below 10 Hz) stays on it, with holes where no frame
 fell and jitter flags where frames fell far from a tick. Windows are always the last L ticks
@@ -31,7 +33,6 @@ seen are counted as gaps; steps before it are warm-up (flagged separately, not c
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -46,12 +47,13 @@ from .geometry import ego_to_world, world_to_ego
 
 
 # Frame timing, in model steps (dt).
-SNAP_TOLERANCE = 0.5  # a frame is snapped to its nearest grid tick (any offset up to half a step) if that tick is free
+NEXT_TICK_TOLERANCE = 0.6  # a frame this close to the tick after the previous frame's is snapped to it...
+SNAP_TOLERANCE = 0.5  # ...else to its nearest grid tick (any offset up to half a step) if that tick is free
 JITTER_FLAG = 0.1  # snaps larger than this are flagged timestamp_jitter
 MIN_FRAME_GAP = 0.1  # frames closer together are refused (FrameRateError): a stream above 10x the model rate
 INTERP_SPAN = 1.5  # resampling interpolates between frames at most this far apart (else the step is a gap)
 PHASE_FRAMES = 64  # the grid's phase is the mean offset of the last this many frames snapped to it...
-PHASE_TRIM = 0.4  # ...that were within this of their tick (a frame snapped to a wrong tick is not counted)
+PHASE_TRIM = 0.45  # ...that lie within this of their median (a frame snapped to a wrong tick is not counted)
 
 
 @dataclass(frozen=True)
@@ -109,22 +111,31 @@ class GridClock:
             # step keeps ticks small when the clock jumps (nanoseconds given as seconds, say),
             # where the true count would overflow int64 or be infinite.
             return Placement(self._tick + self.max_gap + 1, True, 0.0, anchor=True)
+        following = t - self.grid_time(self._tick + 1)
+        if abs(following) <= NEXT_TICK_TOLERANCE * dt:  # the tick after the last frame's: no hole, no collision
+            return Placement(self._tick + 1, True, following)
         k = self._anchor_tick + int(round((t - self._anchor - self._phase) / dt))  # the nearest grid tick
         residual = t - self.grid_time(k)  # |residual| <= SNAP_TOLERANCE * dt
         if k > self._tick:
-            return Placement(k, True, residual)
+            return Placement(k, True, residual)  # frames were lost in between
         return Placement(self._tick, False, residual)  # its tick is taken: the stream is faster than the grid
 
     def accept(self, t: float, placement: Placement) -> None:
         if placement.anchor:
             self._anchor, self._anchor_tick, self._phase = float(t), placement.tick, 0.0
             self._offsets.clear()
-        if placement.on_grid and abs(placement.residual) <= PHASE_TRIM * self.dt:
-            # Frames far from their tick are left out: one snapped to the wrong tick (possible while
-            # the phase is uncertain, in the first frames of a jittering stream) would pull the grid
-            # by a whole step's share.
+        if placement.on_grid:
             self._offsets.append(float(t) - self._anchor - (placement.tick - self._anchor_tick) * self.dt)
-            self._phase = math.fsum(self._offsets) / len(self._offsets)
+            # The mean of the offsets near their median: a frame snapped to a wrong tick (possible
+            # while the phase is uncertain, in the first frames of a jittering stream) is a step
+            # away from the others and is left out instead of pulling the grid.
+            ordered = sorted(self._offsets)  # plain Python: 64 floats, every frame (NumPy's median costs 5x)
+            n = len(ordered)
+            median = ordered[n // 2] if n % 2 else 0.5 * (ordered[n // 2 - 1] + ordered[n // 2])
+            trim = PHASE_TRIM * self.dt
+            near = (ordered if ordered[-1] - median <= trim and median - ordered[0] <= trim
+                    else [o for o in ordered if abs(o - median) <= trim])
+            self._phase = sum(near) / len(near)
         self._tick, self._time = placement.tick, float(t)
 
 

@@ -25,10 +25,10 @@ def test_grid_ticks_of_a_10hz_stream_with_lost_and_jittered_frames():
 
 
 def test_a_10hz_clock_jittering_by_40ms_keeps_its_ticks_once_the_grid_has_settled():
-    # Uniform +-40 ms per frame: consecutive frames can be 20 ms or 180 ms apart. After the first
-    # second (the grid's phase is a mean over the frames seen) every frame keeps its own tick here;
-    # in general about one frame in 1500 lands on a taken tick (its jitter and the phase's error
-    # add up past 50 ms), and the builder resamples that window (tests/runtime/test_frame_rates.py).
+    # Uniform +-40 ms per frame: consecutive frames can be 20 ms or 180 ms apart. Once the grid's
+    # phase (a mean over the frames seen) has settled, every frame keeps its own tick; in 400 such
+    # one-minute streams, 5 had a frame off its tick after the first 2 s (a bad start took up to
+    # 10 s to settle), and the builder resamples those windows (tests/runtime/test_frame_rates.py).
     rng = np.random.default_rng(3)
     times = 100.0 + 0.1 * np.arange(600) + rng.uniform(-0.04, 0.04, 600)
     ticks, on_grid = _ticks(times)
