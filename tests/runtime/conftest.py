@@ -67,3 +67,17 @@ def compiled_tick():
 
     _require_compiled()
     return tick_loops.compiled
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint_path(tmp_path_factory):
+    """A seeded tiny PLOP checkpoint file written by plop_deploy (skipped without torch)."""
+    torch = pytest.importorskip("torch")
+    from plop_deploy.checkpoint import save_checkpoint
+    from plop_deploy.model import PLOP
+    from plop_runtime.config import PLOPConfig
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
+    save_checkpoint(path, PLOP(PLOPConfig.preset("tiny")), step=1, epoch=0)
+    return path
