@@ -15,6 +15,7 @@ import os
 import tempfile
 import time
 from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -22,14 +23,16 @@ import onnx
 
 from plop_deploy.model import PLOP
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import CheckpointError, DataError, ExportError
+from plop_runtime.errors import CheckpointError, ConfigError, DataError, ExportError
 from plop_runtime.samples import check_sample_config, config_sample_key
 
 from . import bundle as bundle_stage
 from . import onnx_export, quantize as quant_stage, tensorrt as trt_stage, verify
 from .head_select import select_ego_head
+from .onnx_export import DEFAULT_OPSET, OnnxExportConfig
 from .prune import prune
-from .verify import SampleSource
+from .quantize import RECIPES, QuantConfig
+from .verify import MIN_TOP_MODE_AGREEMENT, SampleSource, VerifyConfig
 
 log = logging.getLogger("plop_export")
 
@@ -136,81 +139,151 @@ def open_samples(data: str | os.PathLike | SampleSource | None, split: str | tup
     raise DataError(f"{data}: no usable {' or '.join(splits)} split ({'; '.join(errors)})")
 
 
-def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: str | None = None,
-                  keep: tuple[str, ...] | list[str] | None = None, precision: str = "fp32",
-                  recipe: str | None = None, calib_data: str | os.PathLike | SampleSource | None = None, calib_samples: int = 64,
-                  calib_method: str = "minmax", activation_type: str = "quint8", activation_symmetric: bool = False,
-                  heads: str = "measure",
-                  eval_data: str | os.PathLike | SampleSource | None = None, eval_samples: int | None = 200, parity_samples: int = 4,
-                  opset: int = onnx_export.DEFAULT_OPSET, exporter: str = "torchscript",
-                  max_accuracy_loss: float = 0.02, min_top_mode_agreement: float = verify.MIN_TOP_MODE_AGREEMENT,
-                  tensorrt: bool = False, tensorrt_precision: str | None = None, progress: bool = True,
-                  sign_key: Any = None, select_head: bool = True) -> Path:
-    """Export ``checkpoint`` to a deployment bundle folder ``out``; returns the folder.
+EXPORT_CONFIG_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Everything that decides what ``plop-export`` builds, one frozen, versioned object.
 
     variant / keep: "full" | "no-seg" | "ego-only" or a custom list of outputs (default full).
-    precision "int8" with recipe "static-qdq" (needs ``calib_data``: a dataset folder, train split
-    read, or a SampleSource) or "dynamic" (no calibration).
-    eval_data: dataset (or SampleSource) for the accuracy check and the head policy: its val split,
-    else test; defaults to ``calib_data``'s. A dataset folder's test split, when the gate read val,
-    is scored too and only reported. Without held-out data the accuracy check is skipped and the
-    manifest says so. max_accuracy_loss: relative minADE / confADE loss allowed (0.02 = 2 %);
-    min_top_mode_agreement: share of agents whose top mode must not change (0.97).
+    precision "fp32" or "int8" (then ``quant`` is the recipe: static QDQ or dynamic).
+    select_head: ship the graph in which only the commanded ego head runs (plop_export.head_select);
+    False keeps the one-hot over all four heads. tensorrt / tensorrt_precision: also build a TensorRT
+    plan (see plop_export.tensorrt). The data, the output folder, the signing key and the progress
+    bars are arguments of :func:`export_bundle`, not settings of the artefact.
+    """
+
+    variant: str | None = None
+    keep: tuple[str, ...] | None = None
+    precision: str = "fp32"
+    onnx: OnnxExportConfig = field(default_factory=OnnxExportConfig)
+    quant: QuantConfig | None = None
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    select_head: bool = True
+    tensorrt: bool = False
+    tensorrt_precision: str | None = None
+    version: int = EXPORT_CONFIG_VERSION
+
+    def __post_init__(self) -> None:
+        if self.version != EXPORT_CONFIG_VERSION:
+            raise ConfigError(f"export config version {self.version} is not the {EXPORT_CONFIG_VERSION} this "
+                              "plop-export reads; upgrade plop-deploy")
+        if self.keep is not None and not isinstance(self.keep, tuple):
+            object.__setattr__(self, "keep", tuple(self.keep))
+        if self.precision not in PRECISIONS:
+            raise ExportError(f"precision must be one of {list(PRECISIONS)}, got {self.precision!r}")
+        if self.precision == "int8" and self.quant is None:
+            raise ExportError("INT8 needs a recipe: static-qdq with calibration data (--int8 --calib DATA) or "
+                              "the dynamic recipe without (--int8-dynamic)")
+        if self.precision == "fp32" and self.quant is not None:
+            raise ExportError(f"recipe {self.quant.recipe!r} given for an fp32 export; add --int8 or drop the recipe")
+        if self.tensorrt:
+            trt_stage.check_precision(self.precision, self.tensorrt_precision)  # an impossible plan fails first
+        elif self.tensorrt_precision is not None:
+            raise ExportError(f"tensorrt_precision {self.tensorrt_precision!r} given without tensorrt; add --tensorrt")
+
+    @classmethod
+    def from_options(cls, *, variant: str | None = None, keep: tuple[str, ...] | list[str] | None = None,
+                     precision: str = "fp32", recipe: str | None = None, calib_data: Any = None,
+                     calib_samples: int = 64, calib_method: str = "minmax", activation_type: str = "quint8",
+                     activation_symmetric: bool = False, heads: str = "measure", eval_samples: int | None = 200,
+                     parity_samples: int = 4, opset: int = DEFAULT_OPSET, exporter: str = "torchscript",
+                     max_accuracy_loss: float = 0.02,
+                     min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT, tensorrt: bool = False,
+                     tensorrt_precision: str | None = None, select_head: bool = True) -> "ExportConfig":
+        """The config of ``plop-export``'s flat options (:func:`export_bundle`'s keyword form). An INT8
+        export without a recipe takes static-qdq when ``calib_data`` is given."""
+        if precision == "int8":
+            recipe = recipe or ("static-qdq" if calib_data is not None else None)
+            if recipe is not None and recipe not in RECIPES:
+                raise ExportError(f"unknown quantisation recipe {recipe!r}; choose one of {sorted(RECIPES)}")
+        elif recipe is not None and precision in PRECISIONS:
+            raise ExportError(f"recipe {recipe!r} given for an fp32 export; add --int8 or drop the recipe")
+        checks = VerifyConfig(parity_samples=parity_samples, eval_samples=eval_samples,
+                                     max_accuracy_loss=max_accuracy_loss, min_top_mode_agreement=min_top_mode_agreement)
+        quant = (QuantConfig(recipe=recipe, calib_method=calib_method, calib_samples=calib_samples,
+                                         activation_type=activation_type, activation_symmetric=activation_symmetric,
+                                         heads=heads)
+                 if precision == "int8" and recipe is not None else None)
+        return cls(variant=variant, keep=tuple(keep) if keep else None, precision=precision,
+                   onnx=OnnxExportConfig(opset=opset, exporter=exporter), quant=quant, verify=checks,
+                   select_head=select_head, tensorrt=tensorrt, tensorrt_precision=tensorrt_precision)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (the manifest's ``export_config``); :meth:`from_dict` reads it back."""
+        return {"version": self.version, "variant": self.variant, "keep": list(self.keep) if self.keep else None,
+                "precision": self.precision, "onnx": asdict(self.onnx),
+                "quant": asdict(self.quant) if self.quant is not None else None, "verify": asdict(self.verify),
+                "select_head": self.select_head, "tensorrt": self.tensorrt,
+                "tensorrt_precision": self.tensorrt_precision}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ExportConfig":
+        """The config :meth:`to_dict` wrote; ConfigError naming what does not fit."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"an export config is a JSON object, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"export config: unknown fields {unknown}; this plop-export knows {sorted(known)}")
+        try:
+            parts = dict(data)
+            parts["onnx"] = OnnxExportConfig(**parts.get("onnx", {}))
+            parts["quant"] = QuantConfig(**parts["quant"]) if parts.get("quant") else None
+            parts["verify"] = VerifyConfig(**parts.get("verify", {}))
+        except TypeError as exc:
+            raise ConfigError(f"export config: {exc}") from None
+        return cls(**parts)
+
+
+@dataclass
+class _Sources:
+    """What the export reads: the model, its manifest entry, calibration and held-out samples."""
+
+    model: PLOP
+    source: dict[str, Any]
+    calib: SampleSource | None
+    held_out: SampleSource | None
+    split: str | None
+    test_source: Any  # a dataset folder whose test split is scored and only reported (when the gate read val)
+
+
+def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: ExportConfig | None = None, *,
+                  calib_data: str | os.PathLike | SampleSource | None = None,
+                  eval_data: str | os.PathLike | SampleSource | None = None, progress: bool = True,
+                  sign_key: Any = None, **options: Any) -> Path:
+    """Export ``checkpoint`` to a deployment bundle folder ``out``; returns the folder.
+
+    config: an :class:`ExportConfig`, or its flat options as keywords (variant, keep, precision,
+    recipe, calib_samples, calib_method, activation_type, activation_symmetric, heads, eval_samples,
+    parity_samples, opset, exporter, max_accuracy_loss, min_top_mode_agreement, tensorrt,
+    tensorrt_precision, select_head: :meth:`ExportConfig.from_options`), not both.
+    calib_data: calibration samples of the static-qdq recipe (a dataset folder, train split read,
+    or a SampleSource). eval_data: dataset (or SampleSource) for the accuracy check and the head
+    policy: its val split, else test; defaults to ``calib_data``'s. A dataset folder's test split,
+    when the gate read val, is scored too and only reported. Without held-out data the accuracy
+    check is skipped and the manifest says so.
     sign_key: Ed25519 private key (PEM path) to sign the bundle with (plop.sig; see plop_runtime.signing).
-    select_head: ship the graph in which only the commanded ego head runs (plop_export.head_select;
-    recorded in reports.ego_head_selection); False keeps the one-hot over all four heads.
-    tensorrt: also build a TensorRT plan where an NVIDIA GPU is present, shipped in the bundle
-    (files.tensorrt_plan, hashed; see plop_export.tensorrt); tensorrt_precision: its precision,
-    default the bundle's own (fp32 or int8), or tf32 / fp16 / bf16 for an FP32 bundle.
     Raises ParityError (FP32 graph disagrees), AccuracyGateError, CheckpointError, DataError,
     ConfigError, ExportError.
     """
-    if precision not in PRECISIONS:
-        raise ExportError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
-    if precision == "int8":
-        recipe = recipe or ("static-qdq" if calib_data is not None else None)
-        if recipe is None:
-            raise ExportError("INT8 needs a recipe: static-qdq with calibration data (--int8 --calib DATA) or "
-                              "the dynamic recipe without (--int8-dynamic)")
-        if recipe not in quant_stage.RECIPES:
-            raise ExportError(f"unknown quantisation recipe {recipe!r}; choose one of {sorted(quant_stage.RECIPES)}")
-    elif recipe is not None:
-        raise ExportError(f"recipe {recipe!r} given for an fp32 export; add --int8 or drop the recipe")
-    if max_accuracy_loss < 0:
-        raise ExportError(f"max_accuracy_loss must be >= 0, got {max_accuracy_loss}")
-    if tensorrt:
-        trt_stage.check_precision(precision, tensorrt_precision)  # an impossible plan fails before the export
-    elif tensorrt_precision is not None:
-        raise ExportError(f"tensorrt_precision {tensorrt_precision!r} given without tensorrt; add --tensorrt")
+    if config is None:
+        config = ExportConfig.from_options(calib_data=calib_data, **options)
+    elif options:
+        raise ExportError(f"give an ExportConfig or its options ({sorted(options)}), not both")
     if sign_key is not None:  # a bad key fails now, not after the export
         from plop_runtime.signing import load_private_key
 
         sign_key = load_private_key(sign_key)
-    export_cfg = onnx_export.OnnxExportConfig(opset=opset, exporter=exporter)
-    quant_cfg = (quant_stage.QuantConfig(recipe=recipe, calib_method=calib_method, calib_samples=calib_samples,
-                                         activation_type=activation_type,
-                                         activation_symmetric=activation_symmetric, heads=heads)
-                 if precision == "int8" else None)
     out = Path(out).absolute()
-    stages = _Stages(total=6 + (precision == "int8") + bool(tensorrt))
+    stages = _Stages(total=6 + (config.precision == "int8") + bool(config.tensorrt))
     start = time.perf_counter()
 
     with stages.stage("load checkpoint"):
-        model, source = load_source(checkpoint)
-        config = model.config
-        calib, _ = open_samples(calib_data, "train", config) if recipe == "static-qdq" else (None, None)
-        explicit_eval = eval_data is not None
-        try:
-            held_out, split = open_samples(eval_data if explicit_eval else calib_data, HELD_OUT_SPLITS, config)
-        except DataError:
-            if explicit_eval:
-                raise
-            held_out, split = None, None
-        log.info("model %s (%s parameters), checkpoint %s", config.name, f"{model.num_parameters():,}",
-                 source["name"] or "in memory")
-
+        sources = _load(checkpoint, config, calib_data, eval_data)
     with stages.stage("prune"):
-        pruned = prune(model, variant, keep)
+        pruned = prune(sources.model, config.variant, config.keep)
         log.info("variant %s keeps %s, inputs %s\n%s", pruned.variant, list(pruned.outputs), list(pruned.inputs),
                  pruned.report.table())
 
@@ -219,89 +292,37 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
         work = Path(work)
         fp32_path = work / "model.fp32.onnx"
         with stages.stage("ONNX export"):
-            onnx_export.export_onnx(pruned, fp32_path, export_cfg)
-            log.info("wrote %s (%s, opset %d, %s exporter)", fp32_path.name, _size(fp32_path), opset, exporter)
-
+            _export_onnx(pruned, fp32_path, config.onnx)
         # The graph the FP32 bundle ships: only the commanded ego head runs (head_select). Quantisation
         # reads the plain graph (its calibration and node choices know nothing of If bodies) and the
         # quantised graph gets the same rewrite; each shipped graph is the one verified below.
-        fp32_ship, head_selection = _select_head(fp32_path, work / "model.fp32.select.onnx", select_head)
+        fp32_ship, head_selection = _select_head(fp32_path, work / "model.fp32.select.onnx", config.select_head)
         with stages.stage("FP32 parity"):
-            feeds, cases = verify.parity_feeds(pruned, held_out, count=parity_samples)
+            feeds, cases = verify.parity_feeds(pruned, sources.held_out, count=config.verify.parity_samples)
             parity_fp32 = verify.check_parity(pruned, fp32_ship, feeds, precision="fp32", cases=cases)
             log.info("%s", parity_fp32.table())
         reports: dict[str, Any] = {"prune": pruned.report.to_dict(), "parity": {"fp32": parity_fp32.to_dict()},
                                    "ego_head_selection": head_selection}
 
-        final_path, quantization = fp32_ship, None
-        plain_path = fp32_path  # the same graph with the one-hot over all heads (the TensorRT plan's source)
-        if quant_cfg is not None:
-            with stages.stage(f"INT8 quantisation ({recipe})"):
-                int8_path = work / "model.int8.onnx"
-                score = None
-                if held_out is not None:
-                    eval_feeds, _ = quant_stage.sample_feeds(held_out, max(parity_samples, 8))
-                    score = quant_stage.output_error(fp32_path, eval_feeds)
-                result = quant_stage.quantize(fp32_path, int8_path, quant_cfg, calib=calib, score=score, progress=progress)
-                quantization = result.to_dict()
-                plain_path = int8_path
-                final_path, reports["ego_head_selection"] = _select_head(int8_path, work / "model.int8.select.onnx",
-                                                                         select_head)
-                log.info("wrote %s (%s, from %s fp32); %d nodes kept in float; heads: %s", int8_path.name,
-                         _size(int8_path), _size(fp32_path), len(result.nodes_excluded), result.head_decision)
-                parity_int8 = verify.check_parity(pruned, final_path, feeds, precision="int8", cases=cases)
-                reports["parity"]["int8"] = parity_int8.to_dict()
-                log.info("%s", parity_int8.table())
-
+        final_path, plain_path, quantization = fp32_ship, fp32_path, None
+        if config.quant is not None:
+            with stages.stage(f"INT8 quantisation ({config.quant.recipe})"):
+                final_path, plain_path, quantization = _quantise(fp32_path, work, config, sources, pruned, feeds,
+                                                                 cases, reports, progress)
         with stages.stage("accuracy"):
-            if held_out is None:
-                reason = ("no held-out data: pass --eval-data DATA (test or val split)" if calib_data is None else
-                          f"{calib_data} has no test or val split")
-                reports["accuracy"] = {"skipped": reason}
-                log.warning("accuracy check skipped: %s", reason)
-            else:
-                accuracy = verify.evaluate_accuracy(pruned, final_path, held_out, split=split, max_samples=eval_samples,
-                                                    max_accuracy_loss=max_accuracy_loss,
-                                                    min_top_mode_agreement=min_top_mode_agreement, progress=progress)
-                reports["accuracy"] = accuracy.to_dict()
-                reports["accuracy"]["metrics"] = verify.METRICS_NOTE
-                log.info("%s", accuracy.table())
-                test_source = eval_data if explicit_eval else calib_data
-                if split != "test" and isinstance(test_source, (str, Path)):
-                    try:
-                        test_set, _ = open_samples(test_source, "test", config)
-                    except DataError:
-                        test_set = None
-                    if test_set is not None:
-                        reported = verify.evaluate_accuracy(pruned, final_path, test_set, split="test",
-                                                            max_samples=eval_samples,
-                                                            max_accuracy_loss=max_accuracy_loss,
-                                                            min_top_mode_agreement=min_top_mode_agreement,
-                                                            progress=progress)
-                        reports["accuracy_test"] = {**reported.to_dict(), "gated": False}
-                        log.info("reported only, not gated: %s", reported.table())
-                accuracy.gate(precision=precision, recipe=recipe, calib_method=calib_method)
+            _accuracy(pruned, final_path, config, sources, reports, progress, calib_data)
 
         extra_files, plan_info = {}, None
-        if tensorrt:
+        if config.tensorrt:
             with stages.stage("TensorRT"):
-                # From the one-hot form: the same function, and TensorRT's support of ONNX If on the
-                # head selection is not verified here (no GPU); on a GPU the heads cost next to nothing.
-                plan = trt_stage.build_plan_file(plain_path, work, config=config, inputs=pruned.inputs,
-                                                 bundle_precision=precision, precision=tensorrt_precision)
-                reports["tensorrt"] = plan.to_dict()
-                if plan.built:
-                    extra_files, plan_info = {trt_stage.trt.PLAN_KEY: plan.path}, plan.info.to_dict()
-                    log.info("built %s (%s, %s)", plan.path.name, _size(plan.path), plan.reason)
-                else:
-                    log.warning("%s", plan.reason)
+                extra_files, plan_info = _tensorrt(plain_path, work, config, pruned, reports)
 
         with stages.stage("bundle"):
             reports["timings_s"] = dict(stages.timings)
             manifest = bundle_stage.build_manifest(
-                config=config, variant=pruned.variant, outputs=pruned.outputs, inputs=pruned.inputs,
-                precision=precision, quantization=quantization, source_checkpoint=source, reports=reports,
-                opset=opset, exporter=exporter)
+                config=pruned.config, variant=pruned.variant, outputs=pruned.outputs, inputs=pruned.inputs,
+                precision=config.precision, quantization=quantization, source_checkpoint=sources.source,
+                reports=reports, opset=config.onnx.opset, exporter=config.onnx.exporter)
             if plan_info is not None:
                 manifest[trt_stage.trt.MANIFEST_KEY] = plan_info
             manifest["reports"]["kernels_observed"] = verify.observe_kernels(final_path, manifest, feeds[0])
@@ -312,3 +333,97 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, *, variant: st
 
     log.info("export finished in %.1f s: %s", time.perf_counter() - start, out)
     return out
+
+
+def _load(checkpoint: str | Path | PLOP, config: ExportConfig, calib_data: Any, eval_data: Any) -> _Sources:
+    """The model and the samples the export reads (calibration: train split; held out: val, else test)."""
+    model, source = load_source(checkpoint)
+    model_config = model.config
+    recipe = config.quant.recipe if config.quant is not None else None
+    calib, _ = open_samples(calib_data, "train", model_config) if recipe == "static-qdq" else (None, None)
+    explicit_eval = eval_data is not None
+    try:
+        held_out, split = open_samples(eval_data if explicit_eval else calib_data, HELD_OUT_SPLITS, model_config)
+    except DataError:
+        if explicit_eval:
+            raise
+        held_out, split = None, None
+    log.info("model %s (%s parameters), checkpoint %s", model_config.name, f"{model.num_parameters():,}",
+             source["name"] or "in memory")
+    return _Sources(model=model, source=source, calib=calib, held_out=held_out, split=split,
+                    test_source=eval_data if explicit_eval else calib_data)
+
+
+def _export_onnx(pruned, path: Path, config: onnx_export.OnnxExportConfig) -> None:
+    onnx_export.export_onnx(pruned, path, config)
+    log.info("wrote %s (%s, opset %d, %s exporter)", path.name, _size(path), config.opset, config.exporter)
+
+
+def _quantise(fp32_path: Path, work: Path, config: ExportConfig, sources: _Sources, pruned, feeds, cases,
+              reports: dict[str, Any], progress: bool) -> tuple[Path, Path, dict]:
+    """(the graph to ship, the same with the one-hot over all heads, the manifest's quantization entry);
+    the INT8 parity goes into ``reports``."""
+    int8_path = work / "model.int8.onnx"
+    score = None
+    if sources.held_out is not None:
+        eval_feeds, _ = quant_stage.sample_feeds(sources.held_out, max(config.verify.parity_samples, 8))
+        score = quant_stage.output_error(fp32_path, eval_feeds)
+    result = quant_stage.quantize(fp32_path, int8_path, config.quant, calib=sources.calib, score=score,
+                                  progress=progress)
+    final_path, reports["ego_head_selection"] = _select_head(int8_path, work / "model.int8.select.onnx",
+                                                             config.select_head)
+    log.info("wrote %s (%s, from %s fp32); %d nodes kept in float; heads: %s", int8_path.name,
+             _size(int8_path), _size(fp32_path), len(result.nodes_excluded), result.head_decision)
+    parity_int8 = verify.check_parity(pruned, final_path, feeds, precision="int8", cases=cases)
+    reports["parity"]["int8"] = parity_int8.to_dict()
+    log.info("%s", parity_int8.table())
+    return final_path, int8_path, result.to_dict()
+
+
+def _accuracy(pruned, final_path: Path, config: ExportConfig, sources: _Sources, reports: dict[str, Any],
+              progress: bool, calib_data: Any) -> None:
+    """Accuracy of the shipped graph on the held-out split (gated) and, where the gate read val, on the
+    dataset's test split (only reported); AccuracyGateError when the gate fails."""
+    checks = config.verify
+    if sources.held_out is None:
+        reason = ("no held-out data: pass --eval-data DATA (test or val split)" if calib_data is None else
+                  f"{calib_data} has no test or val split")
+        reports["accuracy"] = {"skipped": reason}
+        log.warning("accuracy check skipped: %s", reason)
+        return
+    accuracy = verify.evaluate_accuracy(pruned, final_path, sources.held_out, split=sources.split,
+                                        max_samples=checks.eval_samples, max_accuracy_loss=checks.max_accuracy_loss,
+                                        min_top_mode_agreement=checks.min_top_mode_agreement, progress=progress)
+    reports["accuracy"] = accuracy.to_dict()
+    reports["accuracy"]["metrics"] = verify.METRICS_NOTE
+    log.info("%s", accuracy.table())
+    if sources.split != "test" and isinstance(sources.test_source, (str, Path)):
+        try:
+            test_set, _ = open_samples(sources.test_source, "test", pruned.config)
+        except DataError:
+            test_set = None
+        if test_set is not None:
+            reported = verify.evaluate_accuracy(pruned, final_path, test_set, split="test",
+                                                max_samples=checks.eval_samples,
+                                                max_accuracy_loss=checks.max_accuracy_loss,
+                                                min_top_mode_agreement=checks.min_top_mode_agreement,
+                                                progress=progress)
+            reports["accuracy_test"] = {**reported.to_dict(), "gated": False}
+            log.info("reported only, not gated: %s", reported.table())
+    quant = config.quant
+    accuracy.gate(precision=config.precision, recipe=quant.recipe if quant else None,
+                  calib_method=quant.calib_method if quant else None)
+
+
+def _tensorrt(plain_path: Path, work: Path, config: ExportConfig, pruned, reports: dict[str, Any]):
+    """(extra bundle files, the manifest's tensorrt entry or None)."""
+    # From the one-hot form: the same function, and TensorRT's support of ONNX If on the head
+    # selection is not verified here (no GPU); on a GPU the heads cost next to nothing.
+    plan = trt_stage.build_plan_file(plain_path, work, config=pruned.config, inputs=pruned.inputs,
+                                     bundle_precision=config.precision, precision=config.tensorrt_precision)
+    reports["tensorrt"] = plan.to_dict()
+    if not plan.built:
+        log.warning("%s", plan.reason)
+        return {}, None
+    log.info("built %s (%s, %s)", plan.path.name, _size(plan.path), plan.reason)
+    return {trt_stage.trt.PLAN_KEY: plan.path}, plan.info.to_dict()

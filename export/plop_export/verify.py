@@ -40,6 +40,28 @@ AGREEMENT_METRICS = ("ego_top_mode_agreement", "nbr_top_mode_agreement")
 MIN_TOP_MODE_AGREEMENT = 0.97  # an INT8 graph may change the top mode on at most 3 % of agents
 
 
+@dataclass(frozen=True)
+class VerifyConfig:
+    """How a graph is checked against its source: feeds for output parity (real samples, then the
+    shape cases), held-out samples for accuracy (None: the whole split), the relative minADE /
+    confADE loss allowed (0.02 = 2 %) and the share of agents whose top mode must not change."""
+
+    parity_samples: int = 4
+    eval_samples: int | None = 200
+    max_accuracy_loss: float = 0.02
+    min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT
+
+    def __post_init__(self) -> None:
+        if self.max_accuracy_loss < 0:
+            raise ExportError(f"max_accuracy_loss must be >= 0, got {self.max_accuracy_loss}")
+        if not 0.0 <= self.min_top_mode_agreement <= 1.0:
+            raise ExportError(f"min_top_mode_agreement is a share in [0, 1], got {self.min_top_mode_agreement}")
+        if self.parity_samples < 0:
+            raise ExportError(f"parity_samples must be >= 0, got {self.parity_samples}")
+        if self.eval_samples is not None and self.eval_samples < 1:
+            raise ExportError(f"eval_samples must be >= 1 or None (the whole split), got {self.eval_samples}")
+
+
 class SampleSource(Protocol):
     """What the verifier and the calibrator read (``plop_runtime.samples.SampleReader`` fits).
 

@@ -196,3 +196,36 @@ def test_cli_verbose_and_quiet_exclude_each_other(capsys):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["ckpt.pt", "--out", "b", "--verbose", "--quiet"])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_export_config_is_frozen_versioned_and_round_trips():
+    import dataclasses
+
+    from plop_export.pipeline import EXPORT_CONFIG_VERSION, ExportConfig
+    from plop_runtime.errors import ConfigError, ExportError
+
+    config = ExportConfig.from_options(variant="no-seg", precision="int8", recipe="static-qdq", calib_method="entropy",
+                                       max_accuracy_loss=0.05, select_head=False, opset=18)
+    assert config.version == EXPORT_CONFIG_VERSION and config.quant.calib_method == "entropy"
+    assert config.verify.max_accuracy_loss == 0.05 and config.onnx.opset == 18
+    assert ExportConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.precision = "fp32"
+    with pytest.raises(ConfigError, match="version 99"):
+        ExportConfig.from_dict({**config.to_dict(), "version": 99})
+    with pytest.raises(ConfigError, match=r"unknown fields \['colour'\]"):
+        ExportConfig.from_dict({**config.to_dict(), "colour": "red"})
+    with pytest.raises(ExportError, match="INT8 needs a recipe"):
+        ExportConfig(precision="int8")
+    with pytest.raises(ExportError, match="given for an fp32 export"):
+        ExportConfig(quant=config.quant)
+    with pytest.raises(ExportError, match="max_accuracy_loss must be >= 0"):
+        ExportConfig.from_options(max_accuracy_loss=-1)
+
+
+def test_export_takes_a_config_or_its_options_not_both(tiny_checkpoint, tmp_path):
+    from plop_export.pipeline import ExportConfig
+    from plop_runtime.errors import ExportError
+
+    with pytest.raises(ExportError, match="not both"):
+        export_bundle(tiny_checkpoint, tmp_path / "b", ExportConfig(), variant="no-seg", progress=False)
