@@ -68,8 +68,12 @@ def tool_versions() -> dict[str, str | None]:
 
 def build_manifest(*, config: PLOPConfig, variant: str, outputs: tuple[str, ...], inputs: tuple[str, ...],
                    precision: str, quantization: dict | None, source_checkpoint: dict, reports: dict,
-                   opset: int, exporter: str) -> dict[str, Any]:
-    """The plop.json content, without ``files`` (filled in by :func:`write_bundle`)."""
+                   opset: int, exporter: str, export_config: dict | None = None) -> dict[str, Any]:
+    """The plop.json content, without ``files`` (filled in by :func:`write_bundle`).
+
+    export_config: the export's settings (``plop_export.pipeline.ExportConfig.to_dict``), saved so
+    that ``plop-verify`` re-runs the checks as the export ran them and ``ExportConfig.from_dict``
+    rebuilds the config."""
     if precision not in ("fp32", "int8"):
         raise ExportError(f"precision must be 'fp32' or 'int8', got {precision!r}")
     manifest = {
@@ -87,6 +91,7 @@ def build_manifest(*, config: PLOPConfig, variant: str, outputs: tuple[str, ...]
         "tools": tool_versions(),
         "opset": opset,
         "exporter": exporter,
+        "export_config": export_config,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     return json_clean(manifest)

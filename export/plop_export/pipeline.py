@@ -322,7 +322,8 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
             manifest = bundle_stage.build_manifest(
                 config=pruned.config, variant=pruned.variant, outputs=pruned.outputs, inputs=pruned.inputs,
                 precision=config.precision, quantization=quantization, source_checkpoint=sources.source,
-                reports=reports, opset=config.onnx.opset, exporter=config.onnx.exporter)
+                reports=reports, opset=config.onnx.opset, exporter=config.onnx.exporter,
+                export_config=config.to_dict())
             if plan_info is not None:
                 manifest[trt_stage.trt.MANIFEST_KEY] = plan_info
             manifest["reports"]["kernels_observed"] = verify.observe_kernels(final_path, manifest, feeds[0])

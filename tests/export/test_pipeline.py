@@ -49,6 +49,9 @@ def test_manifest_fields(fp32_bundle, tiny_checkpoint, tiny_config):
     assert reports["prune"]["params_before"] == reports["prune"]["params_after"] > 0
     assert set(manifest["tools"]) >= {"torch", "onnx", "onnxruntime", "polygraphy", "plop_deploy"}
     assert manifest["opset"] == 17 and manifest["created"].endswith("+00:00")
+    from plop_export.pipeline import ExportConfig
+
+    assert ExportConfig.from_dict(manifest["export_config"]) == ExportConfig()
 
 
 def test_embedded_manifest_and_hash(fp32_bundle):
