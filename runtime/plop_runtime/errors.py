@@ -112,6 +112,10 @@ class ConfigMismatchError(CheckpointError):
     """The checkpoint's weights do not fit the configuration it carries (or the one asked for)."""
 
 
+class SourceMismatchError(CheckpointError):
+    """The checkpoint given is not the one a bundle's manifest says it was exported from."""
+
+
 class ExportError(PlopError):
     """An export stage failed."""
 
@@ -122,3 +126,8 @@ class ParityError(ExportError):
 
 class AccuracyGateError(ExportError):
     """The exported model loses more accuracy than allowed."""
+
+
+class VerificationError(ExportError):
+    """A graph fails a check of the verifier beyond accuracy: a branch code departs from the float
+    model's, or its response to an ablated input does not follow the float model's."""
