@@ -221,3 +221,46 @@ def select_ego_head(model: onnx.ModelProto, command: str = "command") -> tuple[o
     del out.graph.value_info[:]
     out.graph.value_info.extend(keep_info)
     return out, HeadSelection(True, commands=k, nodes_per_head=[len(o) for o in own])
+
+
+def restore_all_heads(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The inverse of :func:`select_ego_head`: ``model`` with its head selection replaced by the path it
+    falls back to (all per-command stacks and the one-hot) as plain main-graph nodes, under the tensor
+    and node names they had before the selection. A graph without a selection is returned unchanged.
+
+    The per-layer INT8 report needs it: intermediate tensors of ``If`` bodies cannot be graph outputs,
+    and the original names are what the float graph's tensors are matched by.
+    """
+    graph = model.graph
+    top = next((n for n in graph.node if n.op_type == "If" and n.name == "ego_head_select/if_0"), None)
+    if top is None:
+        return model
+    branch = top
+    while True:  # the deepest else branch holds the original path
+        body = next(a.g for a in branch.attribute if a.name == "else_branch")
+        nested = [n for n in body.node if n.op_type == "If"]
+        if body.name == "ego_heads_all" or not nested:
+            break
+        branch = nested[0]
+    suffix = "__all"
+
+    def original(name: str) -> str:
+        return name[: -len(suffix)] if name.endswith(suffix) else name
+
+    restored = []
+    for node in body.node:
+        n = copy.deepcopy(node)
+        n.input[:] = [original(i) for i in n.input]
+        n.output[:] = [original(o) for o in n.output]
+        n.name = original(n.name)
+        restored.append(n)
+    out = copy.deepcopy(model)
+    nodes = []
+    for node in out.graph.node:
+        if node.name == top.name:
+            nodes.extend(restored)  # the If comes after everything it reads: so do its nodes
+        elif not node.name.startswith("ego_head_select/"):
+            nodes.append(node)
+    del out.graph.node[:]
+    out.graph.node.extend(nodes)
+    return out

@@ -9,7 +9,7 @@ import onnx
 import pytest
 from onnx import helper, numpy_helper
 
-from plop_export.head_select import select_ego_head
+from plop_export.head_select import restore_all_heads, select_ego_head
 from plop_export.onnx_export import export_onnx
 from plop_export.prune import prune
 
@@ -52,6 +52,19 @@ def test_the_rewrite_finds_one_stack_per_command(plain, tiny_config):
     assert not any(n.op_type == "Einsum" for n in selected.graph.node)  # moved into the last branch
     onnx.checker.check_model(selected)
     assert any(n.op_type == "Einsum" for n in model.graph.node)  # the input model is left as it was
+
+
+def test_restoring_all_heads_gives_back_the_plain_graph(plain):
+    """The per-layer INT8 report undoes the selection: the same nodes under the same names, no If left."""
+    pruned, model = plain
+    restored = restore_all_heads(select_ego_head(model)[0])
+    onnx.checker.check_model(restored)
+    key = lambda n: (n.name, n.op_type, tuple(n.input), tuple(n.output))  # noqa: E731
+    assert sorted(map(key, restored.graph.node)) == sorted(map(key, model.graph.node))
+    feeds = _feeds(pruned, 2, [1, 3])
+    for a, b in zip(_session(model).run(None, feeds), _session(restored).run(None, feeds)):
+        np.testing.assert_array_equal(a, b)
+    assert restore_all_heads(model) is model  # nothing selected: unchanged
 
 
 @pytest.mark.parametrize("commands", [[0], [1], [2], [3], [2, 2], [0, 3], [3, 1], [7], [-1], [1, 9]])
