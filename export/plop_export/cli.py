@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                        "test split is then only reported); "
                                                        "default: the --calib dataset")
     p.add_argument("--eval-samples", type=int, default=200, metavar="N")
+    p.add_argument("--report-only", metavar="CHECKS", default="",
+                   help="verifier checks to measure and record without refusing the bundle, comma-separated, from "
+                        "accuracy,branches,sensitivity (for a checkpoint that is not trained yet)")
     p.add_argument("--tensorrt", action="store_true",
                    help="also build a TensorRT plan and ship it in the bundle (needs an NVIDIA GPU; skipped elsewhere)")
     p.add_argument("--tensorrt-precision", choices=TENSORRT_PRECISIONS, default=None,
@@ -90,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
             max_accuracy_loss=args.max_accuracy_loss / 100.0,
             min_top_mode_agreement=args.min_top_mode_agreement / 100.0, tensorrt=args.tensorrt,
             tensorrt_precision=args.tensorrt_precision, progress=not args.quiet,
-            sign_key=args.sign, select_head=not args.all_heads)
+            sign_key=args.sign, select_head=not args.all_heads,
+            report_only=tuple(c.strip() for c in args.report_only.split(",") if c.strip()))
     except PlopError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1,7 +1,10 @@
 """The export pipeline: checkpoint -> prune -> ONNX -> (INT8) -> verify -> (TensorRT plan) -> bundle.
 
-:func:`export_bundle` is the one function ``plop-export`` calls. Each stage logs what it wrote,
-its size and its time (logger ``plop_export``); the timings go into the manifest's reports.
+:func:`export_bundle` is the one function ``plop-export`` calls; what it builds is decided by one
+:class:`ExportConfig` (saved in the manifest), and each step is a small stage function. The verify
+stage is the verifier of ``plop-verify`` (:func:`plop_export.verify.verify_graph`). Each stage logs
+what it wrote, its size and its time (logger ``plop_export``); the timings go into the manifest's
+reports.
 Intermediate files live in a temporary folder next to the output and the bundle is written
 atomically, so a failed export (parity, accuracy gate, Ctrl-C) leaves any previous bundle intact;
 a TensorRT plan is built before that write and goes in with it, hashed like model.onnx.
@@ -191,7 +194,8 @@ class ExportConfig:
                      parity_samples: int = 4, opset: int = DEFAULT_OPSET, exporter: str = "torchscript",
                      max_accuracy_loss: float = 0.02,
                      min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT, tensorrt: bool = False,
-                     tensorrt_precision: str | None = None, select_head: bool = True) -> "ExportConfig":
+                     tensorrt_precision: str | None = None, select_head: bool = True,
+                     report_only: tuple[str, ...] | list[str] = ()) -> "ExportConfig":
         """The config of ``plop-export``'s flat options (:func:`export_bundle`'s keyword form). An INT8
         export without a recipe takes static-qdq when ``calib_data`` is given."""
         if precision == "int8":
@@ -201,7 +205,8 @@ class ExportConfig:
         elif recipe is not None and precision in PRECISIONS:
             raise ExportError(f"recipe {recipe!r} given for an fp32 export; add --int8 or drop the recipe")
         checks = VerifyConfig(parity_samples=parity_samples, eval_samples=eval_samples,
-                                     max_accuracy_loss=max_accuracy_loss, min_top_mode_agreement=min_top_mode_agreement)
+                              max_accuracy_loss=max_accuracy_loss, min_top_mode_agreement=min_top_mode_agreement,
+                              report_only=tuple(report_only))
         quant = (QuantConfig(recipe=recipe, calib_method=calib_method, calib_samples=calib_samples,
                                          activation_type=activation_type, activation_symmetric=activation_symmetric,
                                          heads=heads)
@@ -258,7 +263,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
     config: an :class:`ExportConfig`, or its flat options as keywords (variant, keep, precision,
     recipe, calib_samples, calib_method, activation_type, activation_symmetric, heads, eval_samples,
     parity_samples, opset, exporter, max_accuracy_loss, min_top_mode_agreement, tensorrt,
-    tensorrt_precision, select_head: :meth:`ExportConfig.from_options`), not both.
+    tensorrt_precision, select_head, report_only: :meth:`ExportConfig.from_options`), not both.
     calib_data: calibration samples of the static-qdq recipe (a dataset folder, train split read,
     or a SampleSource). eval_data: dataset (or SampleSource) for the accuracy check and the head
     policy: its val split, else test; defaults to ``calib_data``'s. A dataset folder's test split,
@@ -309,8 +314,8 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
             with stages.stage(f"INT8 quantisation ({config.quant.recipe})"):
                 final_path, plain_path, quantization = _quantise(fp32_path, work, config, sources, pruned, feeds,
                                                                  cases, reports, progress)
-        with stages.stage("accuracy"):
-            _accuracy(pruned, final_path, config, sources, reports, progress, calib_data)
+        with stages.stage("verify"):
+            _verify(sources, pruned, final_path, config, reports, progress, calib_data)
 
         extra_files, plan_info = {}, None
         if config.tensorrt:
@@ -381,39 +386,43 @@ def _quantise(fp32_path: Path, work: Path, config: ExportConfig, sources: _Sourc
     return final_path, int8_path, result.to_dict()
 
 
-def _accuracy(pruned, final_path: Path, config: ExportConfig, sources: _Sources, reports: dict[str, Any],
-              progress: bool, calib_data: Any) -> None:
-    """Accuracy of the shipped graph on the held-out split (gated) and, where the gate read val, on the
-    dataset's test split (only reported); AccuracyGateError when the gate fails."""
-    checks = config.verify
+def _verify(sources: _Sources, pruned, final_path: Path, config: ExportConfig, reports: dict[str, Any],
+            progress: bool, calib_data: Any) -> None:
+    """The verifier of plop-verify (:func:`plop_export.verify.verify_graph`) on the graph to ship, on the
+    held-out split: accuracy (gated; where the gate read val, the dataset's test split is scored and
+    only reported), every branch code and every ablation response. Raises AccuracyGateError or
+    VerificationError when a check fails."""
+    checks = ("accuracy", "branches", "sensitivity")
     if sources.held_out is None:
         reason = ("no held-out data: pass --eval-data DATA (test or val split)" if calib_data is None else
                   f"{calib_data} has no test or val split")
-        reports["accuracy"] = {"skipped": reason}
-        log.warning("accuracy check skipped: %s", reason)
+        for key in checks:
+            reports[key] = {"skipped": reason}
+        log.warning("accuracy, branch and sensitivity checks skipped: %s", reason)
         return
-    accuracy = verify.evaluate_accuracy(pruned, final_path, sources.held_out, split=sources.split,
-                                        max_samples=checks.eval_samples, max_accuracy_loss=checks.max_accuracy_loss,
-                                        min_top_mode_agreement=checks.min_top_mode_agreement, progress=progress)
-    reports["accuracy"] = accuracy.to_dict()
-    reports["accuracy"]["metrics"] = verify.METRICS_NOTE
-    log.info("%s", accuracy.table())
+    test_set = None
     if sources.split != "test" and isinstance(sources.test_source, (str, Path)):
         try:
             test_set, _ = open_samples(sources.test_source, "test", pruned.config)
         except DataError:
             test_set = None
-        if test_set is not None:
-            reported = verify.evaluate_accuracy(pruned, final_path, test_set, split="test",
-                                                max_samples=checks.eval_samples,
-                                                max_accuracy_loss=checks.max_accuracy_loss,
-                                                min_top_mode_agreement=checks.min_top_mode_agreement,
-                                                progress=progress)
-            reports["accuracy_test"] = {**reported.to_dict(), "gated": False}
-            log.info("reported only, not gated: %s", reported.table())
+    bundle = verify.graph_bundle(final_path, pruned, precision=config.precision)
+    report = verify.verify_graph(sources.model, pruned, bundle, sources.held_out, split=sources.split,
+                                 config=config.verify, engines=config.verify.engines, checks=checks,
+                                 test_samples=test_set, progress=progress)
+    first = report.engines[config.verify.engines[0]]
+    reports["accuracy"] = first["accuracy"]
+    if "accuracy_test" in first:
+        reports["accuracy_test"] = first["accuracy_test"]
+    reports["branches"], reports["sensitivity"] = first["branches"], first["sensitivity"]
+    reports["verification"] = {"engines": list(config.verify.engines), "passed": report.passed,
+                               "checks": [c.to_dict() for c in report.checks], "timings_s": report.timings_s}
+    if len(config.verify.engines) > 1:
+        reports["verification"]["per_engine"] = report.engines
+    log.info("%s", report.table())
     quant = config.quant
-    accuracy.gate(precision=config.precision, recipe=quant.recipe if quant else None,
-                  calib_method=quant.calib_method if quant else None)
+    report.raise_if_failed(recipe=quant.recipe if quant else None, calib_method=quant.calib_method if quant else None,
+                           report_only=config.verify.report_only)
 
 
 def _tensorrt(plain_path: Path, work: Path, config: ExportConfig, pruned, reports: dict[str, Any]):

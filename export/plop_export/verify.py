@@ -1,55 +1,81 @@
-"""Stage 4: check the exported graph against the pruned torch graph.
+"""Stage 4: check an exported graph against its float source; the one verifier of plop-export and plop-verify.
 
-Parity: both run the same feeds through Polygraphy's ``Comparator.run`` (ONNX Runtime through
-Polygraphy's ``OnnxrtRunner``, the torch graph through the project's one torch runner,
-``torch_runner.TorchRunner``, wrapped by :func:`polygraphy_runner`), then the run
-results are checked in order - output names, then shapes, then values per output against the
-spec's tolerances (an element passes when ``|onnx - torch| <= atol + rtol * |torch|``) - and every
-failure is reported, not just the first. FP32 must pass (:class:`ParityError` otherwise); INT8
-reports its error distribution (max / mean / p99 absolute error per output).
+:func:`verify_graph` runs every check on each engine asked for (the runtime's own runners, with the
+settings the car uses), in order, and reports every failure, not just the first:
 
-Accuracy: minADE_K, minFDE_K, miss rate (2 m) and confADE (the top mode, the one the car follows)
-of the ONNX model against the torch model on a held-out split; the relative loss on ego and
-neighbour minADE and confADE is gated by ``max_accuracy_loss``, and the top-mode agreement (the
-share of agents whose highest-pi mode is the same in both graphs) by ``min_top_mode_agreement``.
-:class:`AccuracyGateError` names every failing figure, both values and what to try instead.
+- Parity: the torch graph and the exported graph on the same feeds (real samples, then the shape
+  cases N = 1, N = max, batch 2), output names, then shapes, then values per output against the
+  spec's tolerances (an element passes when ``|graph - torch| <= atol + rtol * |torch|``). FP32 must
+  pass; INT8 reports its error distribution (max / mean / p99 absolute error per output).
+- Accuracy: minADE_K, minFDE_K, miss rate (2 m) and confADE (the top mode, the one the car follows)
+  of the graph against the torch model on a held-out split; the relative loss on ego and neighbour
+  minADE and confADE is gated by ``max_accuracy_loss``, and the top-mode agreement (the share of
+  agents whose highest-pi mode is the same in both graphs) by ``min_top_mode_agreement``.
+- Branches: the codes the heads read (image, BEV, ego and neighbour tracks, seg logits where kept)
+  against the float model's, read with forward hooks on the torch side and from a verification-only
+  copy of the graph with the codes as extra outputs (:mod:`plop_export.probe`) on the engine side;
+  relative error and cosine similarity per sample, tolerances from ``plop_runtime.spec.BRANCHES``.
+  Output parity and accuracy alone cannot see a broken camera path in a model whose trajectories do
+  not depend on the camera.
+- Sensitivity: each ablation the graph's inputs allow (``spec.ABLATIONS``): where the float model's
+  trajectories respond to the ablated input, the graph's must respond the same way.
+
+``plop-export`` runs it on the graph it is about to ship (:class:`AccuracyGateError` or
+:class:`VerificationError` refuse it, after the FP32 parity of each exported graph, checked at once
+with :func:`check_parity`: :class:`ParityError`); ``plop-verify`` runs it on an existing bundle
+against the checkpoint its manifest names (:func:`verify_bundle`), with ``--layers`` also the
+per-layer INT8 error (:mod:`plop_export.layers`).
 
 Feeds never carry a zero-size neighbour axis: ONNX Runtime aborts the process on N = 0.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import time
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Protocol
+from typing import Iterable, Iterator, Protocol
 
 import numpy as np
 import torch
 
-from plop_runtime import spec
+from plop_runtime import poly, spec
+from plop_runtime.bundle import Bundle
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import AccuracyGateError, ExportError, ParityError
+from plop_runtime.errors import AccuracyGateError, ExportError, ParityError, VerificationError
 
+from .probe import probe_bundle
 from .prune import PrunedModel, _format_table
 from .torch_runner import TorchRunner
 
 GATED_METRICS = ("ego_minADE", "nbr_minADE", "ego_confADE", "nbr_confADE")
 AGREEMENT_METRICS = ("ego_top_mode_agreement", "nbr_top_mode_agreement")
 MIN_TOP_MODE_AGREEMENT = 0.97  # an INT8 graph may change the top mode on at most 3 % of agents
+CHECKS = ("parity", "accuracy", "branches", "sensitivity")  # the verifier's checks, in the order they run
+log = logging.getLogger("plop_export")
 
 
 @dataclass(frozen=True)
 class VerifyConfig:
     """How a graph is checked against its source: feeds for output parity (real samples, then the
     shape cases), held-out samples for accuracy (None: the whole split), the relative minADE /
-    confADE loss allowed (0.02 = 2 %) and the share of agents whose top mode must not change."""
+    confADE loss allowed (0.02 = 2 %), the share of agents whose top mode must not change, the
+    held-out samples the branch codes and the ablations are compared on, the calibration-like
+    samples of the per-layer INT8 report (``plop-verify --layers``), the engines the export verifies
+    on, and the checks (of :data:`CHECKS`) the export only reports instead of refusing the graph."""
 
     parity_samples: int = 4
     eval_samples: int | None = 200
     max_accuracy_loss: float = 0.02
     min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT
+    branch_samples: int = 16
+    layer_samples: int = 8
+    engines: tuple[str, ...] = ("onnxruntime",)
+    report_only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.max_accuracy_loss < 0:
@@ -58,6 +84,17 @@ class VerifyConfig:
             raise ExportError(f"min_top_mode_agreement is a share in [0, 1], got {self.min_top_mode_agreement}")
         if self.parity_samples < 0:
             raise ExportError(f"parity_samples must be >= 0, got {self.parity_samples}")
+        for name in ("engines", "report_only"):
+            if not isinstance(getattr(self, name), tuple):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
+        unknown = [c for c in self.report_only if c not in CHECKS]
+        if unknown:
+            raise ExportError(f"report_only: unknown checks {unknown}; choose from {list(CHECKS)}")
+        if not self.engines:
+            raise ExportError("engines: name at least one engine to verify on (onnxruntime)")
+        if self.branch_samples < 1 or self.layer_samples < 1:
+            raise ExportError(f"branch_samples and layer_samples must be >= 1, got {self.branch_samples} and "
+                              f"{self.layer_samples}")
         if self.eval_samples is not None and self.eval_samples < 1:
             raise ExportError(f"eval_samples must be >= 1 or None (the whole split), got {self.eval_samples}")
 
@@ -150,6 +187,50 @@ def run_both(pruned: PrunedModel, onnx_path: str | Path, feeds: list[dict[str, n
     return [dict(it) for it in torch_iters], [dict(it) for it in onnx_iters]
 
 
+# The bundle side: the runtime's own runners ------------------------------------------------------
+
+# Runner options per engine for verification: the parity feeds include a batch of 2 (OpenVINO bounds
+# the batch axis, to 1 by default).
+ENGINE_OPTIONS: dict[str, dict] = {"openvino": {"max_batch": 2}}
+
+
+def graph_bundle(model: str | Path | bytes, pruned: PrunedModel | None = None, *, precision: str = "fp32",
+                 manifest: dict | None = None) -> Bundle:
+    """An in-memory Bundle of a graph that is not bundled yet (the export verifies the graph it will
+    ship): its inputs and outputs from ``manifest`` or else from ``pruned`` (the spec's declaration);
+    no hash is checked, there is none yet."""
+    from plop_runtime.bundle import _io_specs
+
+    data = model if isinstance(model, bytes) else Path(model).read_bytes()
+    if manifest is None:
+        if pruned is None:
+            raise ExportError("graph_bundle needs the pruned graph or a manifest to declare its inputs and outputs")
+        manifest = {"variant": pruned.variant, "precision": precision, "config": pruned.config.to_dict(),
+                    "inputs": spec.io_description(pruned.inputs, pruned.config, outputs=False),
+                    "outputs": spec.io_description(pruned.outputs, pruned.config, outputs=True)}
+    config = PLOPConfig.from_dict(manifest["config"])
+    return Bundle(path=Path("<memory>") if isinstance(model, bytes) else Path(model).parent, manifest=manifest,
+                  config=config, model_bytes=data, sha256="(not yet bundled)", variant=manifest["variant"],
+                  precision=manifest["precision"], inputs=_io_specs(manifest, config, "inputs"),
+                  outputs=_io_specs(manifest, config, "outputs"))
+
+
+def open_runner(engine: str, bundle: Bundle, threads: int = 2):
+    """An inactive runtime runner of ``engine`` for ``bundle`` (use it as a context manager)."""
+    from plop_runtime.engines import create_runner
+
+    return create_runner(engine, bundle, threads=threads, **ENGINE_OPTIONS.get(engine, {}))
+
+
+def run_all(runner, feeds: list[dict[str, np.ndarray]], *, progress: bool = False, desc: str = "") -> list[dict]:
+    """``runner.infer`` on each feed (only the inputs it declares), outputs as fresh arrays."""
+    from tqdm import tqdm
+
+    names = runner.bundle.input_names
+    return [{k: np.array(v) for k, v in runner.infer({n: f[n] for n in names}).items()}
+            for f in tqdm(feeds, desc=desc, disable=not progress, leave=False)]
+
+
 # Parity ------------------------------------------------------------------------------------------
 
 @dataclass
@@ -179,6 +260,7 @@ class ParityReport:
     cases: list[str]
     failures: list[str] = field(default_factory=list)
     outputs: list[OutputError] = field(default_factory=list)
+    engine: str = "onnxruntime"
 
     @property
     def passed(self) -> bool:
@@ -197,7 +279,8 @@ class ParityReport:
             rows.append((o.name, f"{o.max_abs:.2e}", f"{o.mean_abs:.2e}", f"{o.p99_abs:.2e}", f"{o.max_rel:.2e}",
                          f"{o.atol:.0e}", f"{100 * o.within_tolerance:.2f} %",
                          ("yes" if o.passed else "NO") if self.precision == "fp32" else "n/a"))
-        head = f"parity ({self.precision}, ONNX Runtime vs torch, {self.feeds} feeds: {', '.join(self.cases)})"
+        engine = {"onnxruntime": "ONNX Runtime", "openvino": "OpenVINO"}.get(self.engine, self.engine)
+        head = f"parity ({self.precision}, {engine} vs torch, {self.feeds} feeds: {', '.join(self.cases)})"
         text = head + "\n" + _format_table(rows)
         if self.failures:
             text += "\nfailures:\n" + "\n".join(f"  - {f}" for f in self.failures)
@@ -433,36 +516,506 @@ def suggestion(precision: str, recipe: str | None, calib_method: str | None) -> 
     return ", or ".join(tips)
 
 
-def evaluate_accuracy(pruned: PrunedModel, onnx_path: str | Path, samples: SampleSource, *, split: str,
-                      max_samples: int | None = None, max_accuracy_loss: float = 0.02,
-                      min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT,
-                      progress: bool = False) -> AccuracyReport:
-    """Metrics of both graphs on ``samples`` (batch 1 each); the gate is applied by the caller."""
-    from tqdm import tqdm
-
+def accuracy_feeds(samples: SampleSource, max_samples: int | None, split: str
+                   ) -> tuple[list[dict[str, np.ndarray]], list[dict[str, np.ndarray]]]:
+    """(batch-1 feeds, raw fields) of the first ``max_samples`` samples (all when None)."""
     count = len(samples) if max_samples is None else min(len(samples), max_samples)
     if count == 0:
         raise ExportError(f"the {split} split has no samples to evaluate accuracy on; pass --eval-data with a held-out split")
-    indices = range(count)
-    feeds = [_ensure_neighbours(samples.model_inputs(i)) for i in indices]
-    truths = [samples[i] for i in indices]
-    torch_out, onnx_out = [], []
-    ref_runner, ort_runner = torch_reference(pruned), onnx_runner(onnx_path)
-    from polygraphy.logger import G_LOGGER
+    return [_ensure_neighbours(samples.model_inputs(i)) for i in range(count)], [samples[i] for i in range(count)]
 
-    with G_LOGGER.verbosity(G_LOGGER.ERROR), ref_runner, ort_runner:
-        for f in tqdm(feeds, desc=f"accuracy ({split})", disable=not progress, leave=False):
-            f = {n: f[n] for n in pruned.inputs}
-            torch_out.append(dict(ref_runner.infer(f)))
-            onnx_out.append({k: np.array(v) for k, v in ort_runner.infer(f).items()})
-    return AccuracyReport(split=split, samples=count, torch=trajectory_metrics(torch_out, truths, pruned.config),
-                          onnx=trajectory_metrics(onnx_out, truths, pruned.config), max_accuracy_loss=max_accuracy_loss,
-                          agreement=top_mode_agreement(torch_out, onnx_out, truths),
+
+def accuracy_report(torch_out: list[dict[str, np.ndarray]], graph_out: list[dict[str, np.ndarray]],
+                    truths: list[dict[str, np.ndarray]], config: PLOPConfig, *, split: str,
+                    max_accuracy_loss: float = 0.02,
+                    min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT) -> AccuracyReport:
+    """Metrics and top-mode agreement of both graphs' outputs on the same samples (batch 1 each)."""
+    return AccuracyReport(split=split, samples=len(truths), torch=trajectory_metrics(torch_out, truths, config),
+                          onnx=trajectory_metrics(graph_out, truths, config), max_accuracy_loss=max_accuracy_loss,
+                          agreement=top_mode_agreement(torch_out, graph_out, truths),
                           min_top_mode_agreement=min_top_mode_agreement)
+
+
+def evaluate_accuracy(pruned: PrunedModel, onnx_path: str | Path, samples: SampleSource, *, split: str,
+                      max_samples: int | None = None, max_accuracy_loss: float = 0.02,
+                      min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT, engine: str = "onnxruntime",
+                      progress: bool = False) -> AccuracyReport:
+    """Metrics of the torch graph and the graph at ``onnx_path`` on ``engine`` on ``samples`` (batch 1
+    each); the gate is applied by the caller."""
+    feeds, truths = accuracy_feeds(samples, max_samples, split)
+    bundle = graph_bundle(onnx_path, pruned)
+    with TorchRunner(pruned, mode="eager", threads=max(1, torch.get_num_threads()), name="torch") as ref:
+        torch_out = run_all(ref, feeds, progress=progress, desc=f"accuracy ({split}, torch)")
+    with open_runner(engine, bundle) as runner:
+        graph_out = run_all(runner, feeds, progress=progress, desc=f"accuracy ({split}, {engine})")
+    return accuracy_report(torch_out, graph_out, truths, pruned.config, split=split,
+                           max_accuracy_loss=max_accuracy_loss, min_top_mode_agreement=min_top_mode_agreement)
 
 
 METRICS_NOTE = ("plop_runtime.metrics.MetricAccumulator: minADE_K, minFDE_K, MR_K at 2 m with K = num_modes, confADE; "
                 "top_mode_agreement: share of agents with the same highest-pi mode in both graphs")
+
+
+# Branches: the codes the heads read ----------------------------------------------------------------
+
+def torch_codes(model, feeds: list[dict[str, np.ndarray]], names: Iterable[str]) -> list[dict[str, np.ndarray]]:
+    """The float model's branch codes on each feed, read with forward hooks
+    (:func:`plop_deploy.activity.branch_codes`): image (B, Ci), bev (B, Cb), ego (B, He),
+    nbr (B, N, Hn) and seg (the seg_logits output), for the branch ``names`` asked for."""
+    from plop_deploy.activity import branch_codes
+
+    names = tuple(names)
+    out = []
+    with torch.inference_mode(), branch_codes(model) as codes:
+        for f in feeds:
+            t = {k: torch.from_numpy(np.ascontiguousarray(f[k])) for k in spec.INPUT_NAMES}
+            result = model(**t)
+            sample = {}
+            for name in names:
+                if name == "seg":
+                    sample[name] = result["seg_logits"].numpy().copy()
+                elif name == "nbr":  # the encoder runs on (B * N, P, 2): back to (B, N, Hn)
+                    sample[name] = codes["nbr"].reshape(*t["nbr_past"].shape[:2], -1).numpy().copy()
+                else:
+                    sample[name] = codes[name].numpy().copy()
+            out.append(sample)
+    return out
+
+
+@dataclass
+class BranchError:
+    """How far one branch's code in the graph departs from the float model's, over the samples:
+    per sample the relative error ``||graph - float|| / ||float||`` and the cosine similarity."""
+
+    name: str
+    samples: int
+    max_rel_error: float
+    mean_rel_error: float
+    min_cosine: float
+    tolerance: spec.BranchTolerance
+
+    @property
+    def passed(self) -> bool:  # NaN fails both comparisons
+        return self.max_rel_error <= self.tolerance.max_rel_error and self.min_cosine >= self.tolerance.min_cosine
+
+    def describe(self) -> str:
+        return (f"relative error max {self.max_rel_error:.3g} (allowed {self.tolerance.max_rel_error:g}), "
+                f"mean {self.mean_rel_error:.3g}; cosine min {self.min_cosine:.6f} "
+                f"(required {self.tolerance.min_cosine:g}); {self.samples} samples")
+
+    def to_dict(self) -> dict:
+        return {"samples": self.samples, "max_rel_error": self.max_rel_error, "mean_rel_error": self.mean_rel_error,
+                "min_cosine": self.min_cosine, "max_rel_error_allowed": self.tolerance.max_rel_error,
+                "min_cosine_required": self.tolerance.min_cosine, "passed": self.passed}
+
+
+def compare_branches(reference: list[dict[str, np.ndarray]], candidate: list[dict[str, np.ndarray]],
+                     precision: str) -> list[BranchError]:
+    """:class:`BranchError` of every branch in ``reference`` (float model) against ``candidate``
+    (the graph), per sample, with the tolerances of ``plop_runtime.spec.BRANCHES`` for ``precision``."""
+    errors = []
+    for name in reference[0] if reference else ():
+        rel, cos = [], []
+        for ref, got in zip(reference, candidate):
+            a = ref[name].astype(np.float64).ravel()
+            b = got[name].astype(np.float64).ravel()
+            if a.shape != b.shape or not np.isfinite(b).all():
+                rel.append(np.inf)
+                cos.append(-1.0)
+                continue
+            na, nb = np.linalg.norm(a), np.linalg.norm(b)
+            rel.append(float(np.linalg.norm(b - a) / max(na, 1e-12)) if na or nb else 0.0)
+            cos.append(float(a @ b / (na * nb)) if na and nb else float(na == nb))
+        errors.append(BranchError(name=name, samples=len(rel), max_rel_error=float(np.max(rel)),
+                                  mean_rel_error=float(np.mean(rel)), min_cosine=float(np.min(cos)),
+                                  tolerance=spec.branch_spec(name).tolerance[precision]))
+    return errors
+
+
+# Sensitivity: the graph responds to each input as the float model does --------------------------
+
+def expected_paths(outputs: dict[str, np.ndarray], present: np.ndarray | None, config: PLOPConfig) -> np.ndarray:
+    """Each agent's expected trajectory, the pi-weighted mean of its modes at the T future steps:
+    (1 + neighbours present, T, 2) metres, the ego first, then the rows where ``present`` (N,)."""
+    times = poly.time_grid(config.horizon, config.dt)
+    paths = [np.einsum("k,kat->ta", outputs["ego_pi"][0], poly.evaluate(outputs["ego_coef"][0], times))[None]]
+    if "nbr_coef" in outputs and present is not None and present.any():
+        n = min(len(present), outputs["nbr_coef"].shape[1])
+        rows = np.flatnonzero(present[:n])
+        means = poly.evaluate(outputs["nbr_coef"][0, rows], times)  # (n, K, 2, T)
+        paths.append(np.einsum("nk,nkat->nta", outputs["nbr_pi"][0, rows], means))
+    return np.concatenate(paths).astype(np.float64)
+
+
+@dataclass
+class SensitivityResult:
+    """One ablation's effect on the float model and on the graph (see ``spec.SensitivityTolerance``)."""
+
+    ablation: str
+    samples: int
+    response_float: float  # RMS change of the expected trajectories, metres
+    response_graph: float
+    rel_error: float  # ||d_graph - d_float|| / ||d_float||
+    tolerance: spec.SensitivityTolerance
+
+    @property
+    def checked(self) -> bool:
+        return self.response_float >= self.tolerance.min_response
+
+    @property
+    def passed(self) -> bool:
+        return not self.checked or self.rel_error <= self.tolerance.max_rel_error
+
+    def describe(self) -> str:
+        if not self.checked:
+            return (f"the float model does not respond (RMS {self.response_float:.3g} m < "
+                    f"{self.tolerance.min_response:g} m; the graph: {self.response_graph:.3g} m): not checked")
+        return (f"response {self.response_graph:.3g} m against the float model's {self.response_float:.3g} m, "
+                f"relative error {self.rel_error:.3g} (allowed {self.tolerance.max_rel_error:g}); "
+                f"{self.samples} samples")
+
+    def to_dict(self) -> dict:
+        return {"samples": self.samples, "response_float_m": self.response_float,
+                "response_graph_m": self.response_graph, "rel_error": self.rel_error,
+                "min_response_m": self.tolerance.min_response, "max_rel_error": self.tolerance.max_rel_error,
+                "checked": self.checked, "passed": self.passed, "ablation": spec.ABLATIONS[self.ablation].doc}
+
+
+def sensitivity(name: str, feeds: list[dict[str, np.ndarray]], float_base: list[dict], float_ablated: list[dict],
+                graph_base: list[dict], graph_ablated: list[dict], config: PLOPConfig,
+                precision: str) -> SensitivityResult:
+    """How the graph's expected trajectories respond to ablation ``name`` against the float model's.
+
+    Agents: the ego and the neighbours present both before and after the ablation (a neighbour the
+    ablation removes has no trajectory to compare)."""
+    d_float, d_graph = [], []
+    for f, fb, fa, gb, ga in zip(feeds, float_base, float_ablated, graph_base, graph_ablated):
+        present = None
+        if "nbr_mask" in f:
+            present = (f["nbr_mask"][0] > 0.5) & (spec.ablate(f, name)["nbr_mask"][0] > 0.5)
+        d_float.append(expected_paths(fa, present, config) - expected_paths(fb, present, config))
+        d_graph.append(expected_paths(ga, present, config) - expected_paths(gb, present, config))
+    df, dg = np.concatenate(d_float), np.concatenate(d_graph)
+    norm = float(np.linalg.norm(df))
+    rel = float(np.linalg.norm(dg - df) / norm) if norm else (0.0 if not np.linalg.norm(dg) else float("inf"))
+    if not np.isfinite(dg).all():
+        rel = float("inf")
+    rms = lambda d: float(np.sqrt(np.mean(np.sum(d * d, axis=-1))))  # noqa: E731 - metres per agent-step
+    return SensitivityResult(ablation=name, samples=len(feeds), response_float=rms(df), response_graph=rms(dg),
+                             rel_error=rel, tolerance=spec.SENSITIVITY[precision])
+
+
+# The verifier: every check, on every engine --------------------------------------------------------
+
+@dataclass(frozen=True)
+class Check:
+    """One verdict: which check, on what (an output, a branch, an ablation), on which engine."""
+
+    check: str
+    item: str
+    engine: str
+    passed: bool
+    detail: str
+
+    def to_dict(self) -> dict:
+        return {"check": self.check, "item": self.item, "engine": self.engine, "passed": self.passed,
+                "detail": self.detail}
+
+
+@dataclass
+class VerifyReport:
+    """Every check of a graph against its float source (:func:`verify_graph`), per engine.
+
+    ``engines[e]`` holds the full figures per check (the manifest's form: parity, accuracy,
+    accuracy_test, branches, sensitivity), ``checks`` one verdict per item, ``skipped`` why a
+    check did not run, ``layers`` the per-layer INT8 report when asked for.
+    """
+
+    precision: str
+    checks: list[Check] = field(default_factory=list)
+    engines: dict[str, dict] = field(default_factory=dict)
+    skipped: dict[str, str] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    layers: object | None = None  # plop_export.layers.LayerReport
+    accuracy: dict[str, AccuracyReport] = field(default_factory=dict)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    def failures(self) -> list[Check]:
+        return [c for c in self.checks if not c.passed]
+
+    def to_dict(self) -> dict:
+        return {"precision": self.precision, "passed": self.passed, "checks": [c.to_dict() for c in self.checks],
+                "engines": self.engines, "skipped": self.skipped, "timings_s": self.timings_s,
+                **({"layers": self.layers.to_dict()} if self.layers is not None else {})}
+
+    def table(self) -> str:
+        """Every check as a row (check, item, engine, verdict, figures), then the failures named."""
+        rows = [("check", "item", "engine", "result", "figures")]
+        for c in self.checks:
+            rows.append((c.check, c.item, c.engine, "ok" if c.passed else "FAIL", c.detail))
+        text = f"verification ({self.precision})\n" + _format_table(rows)
+        for check, why in self.skipped.items():
+            text += f"\n{check}: skipped ({why})"
+        failures = self.failures()
+        if failures:
+            text += f"\nFAILED ({len(failures)} check(s)):\n" + "\n".join(
+                f"  - {c.check} {c.item} on {c.engine}: {c.detail}" for c in failures)
+        return text
+
+    def raise_if_failed(self, *, recipe: str | None = None, calib_method: str | None = None,
+                        report_only: tuple[str, ...] = ()) -> None:
+        """AccuracyGateError when the accuracy gate fails (its figures and what to try, then any other
+        failure), else VerificationError naming every failed check; nothing when all pass. Checks in
+        ``report_only`` (names of :data:`CHECKS`) never raise."""
+        skip = {_CHECK_OF.get(c, c) for c in report_only}
+        failures = [c for c in self.failures() if c.check not in skip]
+        if not failures:
+            return
+        others = [c for c in failures if c.check != "accuracy"]
+        lines = "; ".join(f"{c.check} {c.item} on {c.engine}: {c.detail}" for c in others)
+        failed = [self.accuracy[c.engine] for c in failures if c.check == "accuracy"]
+        if failed:
+            try:
+                failed[0].gate(precision=self.precision, recipe=recipe, calib_method=calib_method)
+            except AccuracyGateError as exc:
+                if others:
+                    raise AccuracyGateError(f"{exc}. Also failed: {lines}") from None
+                raise
+        raise VerificationError(f"the {self.precision} graph fails {len(others)} check(s) beyond accuracy: {lines}; "
+                                "a branch that departs from the float model, or a response that does not follow "
+                                "its, points at the layers to keep in float (plop-verify --layers) or a broken graph")
+
+
+_CHECK_OF = {"branches": "branch"}  # CHECKS name -> the Check.check its verdicts carry
+
+
+def _ablation_feeds(feeds: list[dict[str, np.ndarray]], names: tuple[str, ...]) -> dict[str, list[dict]]:
+    return {name: [spec.ablate(f, name) for f in feeds] for name in names}
+
+
+def verify_graph(model, pruned: PrunedModel, bundle: Bundle, samples: SampleSource | None, *, split: str | None,
+                 config: VerifyConfig | None = None, engines: tuple[str, ...] = ("onnxruntime",),
+                 checks: tuple[str, ...] = CHECKS, test_samples: SampleSource | None = None, threads: int = 2,
+                 progress: bool = False) -> VerifyReport:
+    """Check ``bundle``'s graph against its float source on each engine in ``engines``.
+
+    model: the float PLOP (its branch codes are read with hooks); pruned: the same pruned to the
+    bundle's outputs (the reference outputs). samples: held-out samples (their ``split``) for the
+    accuracy gate, the branch codes and the ablations; without them only output parity runs (on
+    the shape cases). checks: any of :data:`CHECKS`, in that order:
+
+    - parity: every output against the torch graph (``compare``; FP32 gated by the spec's
+      tolerances, INT8 measured, non-finite values fail either way);
+    - accuracy: minADE / confADE loss and top-mode agreement (:class:`AccuracyReport`), and the
+      ``test_samples`` split scored and only reported;
+    - branches: each fusion input the graph computes (``spec.branches_for``) against the float
+      model's on ``config.branch_samples`` samples, through a verification-only copy of the graph
+      with the codes as outputs (:mod:`plop_export.probe`), tolerances from ``spec.BRANCHES``;
+    - sensitivity: each ablation the graph's inputs allow (``spec.ablations_for``): where the float
+      model's trajectories respond, the graph's must respond the same way (``spec.SENSITIVITY``).
+
+    Returns the report; nothing raises for a failed check (:meth:`VerifyReport.raise_if_failed`).
+    """
+    config = config or VerifyConfig()
+    unknown = [c for c in checks if c not in CHECKS]
+    if unknown:
+        raise ExportError(f"unknown checks {unknown}; choose from {list(CHECKS)}")
+    precision = bundle.precision
+    report = VerifyReport(precision=precision)
+    if samples is None or not len(samples):
+        for c in checks:
+            if c != "parity":
+                report.skipped[c] = "no held-out samples (--data DIR with a val or test split)"
+        checks = tuple(c for c in checks if c == "parity")
+    timer = _Timer(report)
+    names = {b.name for b in spec.branches_for(bundle.output_names)}
+    ablations = tuple(a.name for a in spec.ablations_for(bundle.input_names))
+
+    # The float side, once for every engine.
+    reference = TorchRunner(pruned, mode="eager", threads=max(1, torch.get_num_threads()), name="torch")
+    ref: dict[str, object] = {}
+    with timer("torch reference"), reference:
+        if "parity" in checks:
+            feeds, cases = parity_feeds(pruned, samples, count=config.parity_samples)
+            ref["parity"] = (feeds, cases, run_all(reference, feeds))
+        if "accuracy" in checks:
+            feeds, truths = accuracy_feeds(samples, config.eval_samples, split)
+            ref["accuracy"] = (feeds, truths, run_all(reference, feeds, progress=progress, desc=f"accuracy ({split}, torch)"))
+            if test_samples is not None and len(test_samples):
+                feeds, truths = accuracy_feeds(test_samples, config.eval_samples, "test")
+                ref["accuracy_test"] = (feeds, truths, run_all(reference, feeds, progress=progress,
+                                                               desc="accuracy (test, torch)"))
+        if "branches" in checks or "sensitivity" in checks:
+            count = min(len(samples), config.branch_samples)
+            feeds = [_ensure_neighbours(samples.model_inputs(i)) for i in range(count)]
+            ref["feeds"] = feeds
+            if "sensitivity" in checks:
+                ablated = _ablation_feeds(feeds, ablations)
+                ref["sensitivity"] = (run_all(reference, feeds), {a: run_all(reference, fs) for a, fs in ablated.items()},
+                                      ablated)
+    if "branches" in checks:
+        with timer("torch branch codes"):
+            ref["branches"] = torch_codes(model.eval(), ref["feeds"], [b for b in spec.BRANCH_NAMES if b in names])
+        probe, probe_outputs = probe_bundle(bundle)
+
+    for engine in engines:
+        section = report.engines.setdefault(engine, {})
+        with timer(f"{engine}"), open_runner(engine, bundle, threads) as runner:
+            if "parity" in checks:
+                feeds, cases, torch_out = ref["parity"]
+                parity = compare(torch_out, run_all(runner, feeds), pruned.outputs, precision=precision, cases=cases)
+                parity.engine = engine
+                section["parity"] = parity.to_dict()
+                worst = max(parity.outputs, key=lambda o: o.max_rel, default=None)
+                detail = "; ".join(parity.failures) if parity.failures else (
+                    f"{len(parity.outputs)} outputs, {parity.feeds} feeds"
+                    + (f"; worst {worst.name} max abs {worst.max_abs:.2e}" if worst else "")
+                    + ("" if precision == "fp32" else " (INT8: measured, the accuracy gate judges)"))
+                report.checks.append(Check("parity", "outputs", engine, parity.passed, detail))
+            if "accuracy" in checks:
+                feeds, truths, torch_out = ref["accuracy"]
+                accuracy = accuracy_report(torch_out, run_all(runner, feeds, progress=progress,
+                                                              desc=f"accuracy ({split}, {engine})"),
+                                           truths, pruned.config, split=split,
+                                           max_accuracy_loss=config.max_accuracy_loss,
+                                           min_top_mode_agreement=config.min_top_mode_agreement)
+                section["accuracy"] = {**accuracy.to_dict(), "metrics": METRICS_NOTE}
+                report.accuracy[engine] = accuracy
+                failures = accuracy.failures()
+                detail = "; ".join(failures) if failures else ", ".join(
+                    f"{m} {100 * accuracy.loss(m):+.2f} %" for m in accuracy.gated)
+                report.checks.append(Check("accuracy", split, engine, not failures, detail))
+                if "accuracy_test" in ref:
+                    feeds, truths, torch_out = ref["accuracy_test"]
+                    reported = accuracy_report(torch_out, run_all(runner, feeds), truths, pruned.config, split="test",
+                                               max_accuracy_loss=config.max_accuracy_loss,
+                                               min_top_mode_agreement=config.min_top_mode_agreement)
+                    section["accuracy_test"] = {**reported.to_dict(), "gated": False}
+            if "sensitivity" in checks:
+                float_base, float_ablated, ablated = ref["sensitivity"]
+                graph_base = run_all(runner, ref["feeds"])
+                section["sensitivity"] = {}
+                for name in ablations:
+                    result = sensitivity(name, ref["feeds"], float_base, float_ablated[name], graph_base,
+                                         run_all(runner, ablated[name]), pruned.config, precision)
+                    section["sensitivity"][name] = result.to_dict()
+                    report.checks.append(Check("sensitivity", name, engine, result.passed, result.describe()))
+        if "branches" in checks:
+            with timer(f"{engine} branch codes"), open_runner(engine, probe, threads) as runner:
+                got = [{b: out[probe_outputs[b]] for b in names} for out in run_all(runner, ref["feeds"])]
+            section["branches"] = {}
+            for err in compare_branches(ref["branches"], got, precision):
+                section["branches"][err.name] = err.to_dict()
+                report.checks.append(Check("branch", err.name, engine, err.passed, err.describe()))
+    order = {"parity": 0, "accuracy": 1, "branch": 2, "sensitivity": 3}
+    items = {**{("branch", n): i for i, n in enumerate(spec.BRANCH_NAMES)},
+             **{("sensitivity", n): i for i, n in enumerate(spec.ABLATIONS)}}
+    report.checks.sort(key=lambda c: (engines.index(c.engine), order[c.check], items.get((c.check, c.item), 0)))
+    return report
+
+
+class _Timer:
+    """Logs and records each part of :func:`verify_graph` with its wall time."""
+
+    def __init__(self, report: VerifyReport) -> None:
+        self.report = report
+
+    @contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        start = time.perf_counter()
+        yield
+        self.report.timings_s[name] = round(time.perf_counter() - start, 3)
+        log.info("verify: %s in %.1f s", name, self.report.timings_s[name])
+
+
+# plop-verify: the checks again, on a bundle that exists ------------------------------------------
+
+def check_source(manifest: dict, source: dict, model) -> None:
+    """SourceMismatchError unless the checkpoint loaded (``source``, its manifest entry form, and
+    ``model``) is the one the bundle's manifest names."""
+    from plop_runtime.errors import SourceMismatchError
+
+    named = manifest.get("source_checkpoint") or {}
+    if named.get("sha256"):
+        if named["sha256"] != source.get("sha256"):
+            raise SourceMismatchError(
+                f"the bundle was exported from checkpoint {named.get('name')!r} (sha256 {named['sha256'][:16]}...), "
+                f"but {source.get('name')!r} is another file (sha256 {str(source.get('sha256'))[:16]}...); "
+                "pass the bundle's source checkpoint with --checkpoint")
+    elif named.get("state_dict_sha256"):
+        from .pipeline import load_source
+
+        _, entry = load_source(model)
+        if entry["state_dict_sha256"] != named["state_dict_sha256"]:
+            raise SourceMismatchError(
+                f"the bundle was exported from an in-memory model (weights sha256 {named['state_dict_sha256'][:16]}...), "
+                f"and {source.get('name')!r} holds other weights (sha256 {entry['state_dict_sha256'][:16]}...); "
+                "pass the checkpoint of the model the bundle was exported from")
+    else:
+        raise SourceMismatchError("the bundle's manifest names no source checkpoint (no sha256); it cannot be "
+                                  "verified against a checkpoint: re-export it with plop-export")
+
+
+def verify_config_of(manifest: dict) -> VerifyConfig:
+    """The checks' settings the bundle was exported with (``export_config.verify``), else the defaults."""
+    saved = (manifest.get("export_config") or {}).get("verify")
+    if not saved:
+        return VerifyConfig()
+    known = {f for f in VerifyConfig.__dataclass_fields__}
+    return VerifyConfig(**{k: v for k, v in saved.items() if k in known})
+
+
+def verify_bundle(bundle: str | Path, checkpoint: str | Path, data: str | Path, *, split: str = "val",
+                  engines: tuple[str, ...] | list[str] = ("onnxruntime",), layers: bool = False,
+                  config: VerifyConfig | None = None, eval_samples: int | None = None,
+                  branch_samples: int | None = None, calib_split: str = "train", threads: int = 2,
+                  trusted_keys=None, progress: bool = False) -> VerifyReport:
+    """``plop-verify``: the export's checks (:func:`verify_graph`) again on the bundle folder
+    ``bundle``, against its source ``checkpoint``, on ``data``'s ``split``, on each of ``engines``.
+
+    The bundle is loaded and verified as the runtime loads it (hashes; signature with
+    ``trusted_keys``). config: the checks' settings (default: those the bundle was exported with,
+    ``export_config.verify`` in its manifest); eval_samples / branch_samples override two of them.
+    layers: also the per-layer INT8 error report
+    (:func:`plop_export.layers.layer_report`, on ``calib_split`` samples; INT8 static QDQ only).
+    Raises SourceMismatchError when the checkpoint is not the bundle's source, DataError, BundleError.
+    """
+    from plop_runtime.bundle import load_bundle
+
+    from .pipeline import load_source, open_samples
+    from .prune import prune
+
+    loaded = load_bundle(bundle, trusted_keys=trusted_keys)
+    model, source = load_source(checkpoint)
+    check_source(loaded.manifest, source, model)
+    if model.config != loaded.config:
+        from plop_runtime.errors import SourceMismatchError
+
+        raise SourceMismatchError(f"checkpoint {checkpoint} has config {model.config.name!r}, the bundle "
+                                  f"{loaded.config.name!r}; pass the bundle's source checkpoint")
+    config = config or verify_config_of(loaded.manifest)
+    if eval_samples is not None:
+        config = dataclasses.replace(config, eval_samples=eval_samples)
+    if branch_samples is not None:
+        config = dataclasses.replace(config, branch_samples=branch_samples)
+    pruned = prune(model, keep=loaded.output_names, measure=False)
+    samples, split = open_samples(data, split, model.config)
+    log.info("verifying %s (%s %s) against %s on the %s split of %s, engines %s", bundle, loaded.variant,
+             loaded.precision, source["name"], split, data, ", ".join(engines))
+    report = verify_graph(model, pruned, loaded, samples, split=split, config=config, engines=tuple(engines),
+                          threads=threads, progress=progress)
+    if layers:
+        from .layers import layer_report
+
+        calib, _ = open_samples(data, calib_split, model.config)
+        start = time.perf_counter()
+        report.layers = layer_report(loaded, pruned, calib, samples=config.layer_samples,
+                                     export_config=loaded.manifest.get("export_config") or {}, threads=threads)
+        report.timings_s["layers"] = round(time.perf_counter() - start, 3)
+    return report
 
 
 # What the engines run on the exporting machine (issue 23) ------------------------------------------
@@ -479,16 +1032,11 @@ def observe_kernels(model_path: str | Path, manifest: dict, feeds: dict[str, np.
     ISA class (:func:`plop_runtime.tools.sysinfo.cpu_isa`) because what runs depends on it; a bundle exported on
     another CPU kind records that kind. Each engine's runner reports its own kernels (the runtime's
     ``Runner.kernel_report``), on an in-memory bundle of the graph and ``manifest`` (no hash yet)."""
-    from plop_runtime.bundle import Bundle, _io_specs
     from plop_runtime.engines import create_runner
     from plop_runtime.errors import PlopError
     from plop_runtime.tools.sysinfo import cpu_info, cpu_isa
 
-    config = PLOPConfig.from_dict(manifest["config"])
-    data = Path(model_path).read_bytes()
-    bundle = Bundle(path=Path(model_path).parent, manifest=manifest, config=config, model_bytes=data,
-                    sha256="(not yet bundled)", variant=manifest["variant"], precision=manifest["precision"],
-                    inputs=_io_specs(manifest, config, "inputs"), outputs=_io_specs(manifest, config, "outputs"))
+    bundle = graph_bundle(model_path, manifest=manifest)
     feed = {name: feeds[name] for name in bundle.input_names}
     observed: dict = {"cpu": cpu_info()["model"]}
     for engine in engines:

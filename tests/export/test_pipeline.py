@@ -224,6 +224,8 @@ def test_export_config_is_frozen_versioned_and_round_trips():
         ExportConfig(quant=config.quant)
     with pytest.raises(ExportError, match="max_accuracy_loss must be >= 0"):
         ExportConfig.from_options(max_accuracy_loss=-1)
+    with pytest.raises(ExportError, match=r"report_only: unknown checks \['branch'\]"):
+        ExportConfig.from_options(report_only=["branch"])
 
 
 def test_export_takes_a_config_or_its_options_not_both(tiny_checkpoint, tmp_path):
