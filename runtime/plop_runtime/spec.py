@@ -326,37 +326,3 @@ MANIFEST_SCHEMA = 1
 MANIFEST_FORMAT = "plop-bundle"
 ONNX_METADATA_KEY = "plop.json"
 
-
-# Input ablations: each input replaced by its neutral value, to measure what the network reads ---------
-
-
-@dataclass(frozen=True)
-class Ablation:
-    """Graph inputs set to zero together: ``inputs`` names them; ``doc`` says what the zeros mean."""
-
-    name: str
-    inputs: tuple[str, ...]
-    doc: str
-
-
-ABLATIONS: dict[str, Ablation] = {a.name: a for a in (
-    Ablation("camera", ("image",), "every image all zeros after normalisation: the mean colour, no content"),
-    Ablation("bev", ("bev",), "the BEV stack all zeros: an empty scene (no lidar point, no detection)"),
-    Ablation("neighbours", ("nbr_past", "nbr_mask"), "no neighbour present: tracks zeroed, mask 0 (their outputs "
-             "are then what the graph gives a zero track)"),
-)}
-
-
-def ablate(feeds, name: str):
-    """A copy of ``feeds`` (name -> array, numpy or torch) with the inputs of ablation ``name`` zeroed;
-    inputs the feeds do not hold (an ego-only graph has no neighbour inputs) are left out."""
-    if name not in ABLATIONS:
-        raise ConfigError(f"unknown ablation {name!r}; choose from {sorted(ABLATIONS)}")
-    import numpy as np
-
-    out = dict(feeds)
-    for key in ABLATIONS[name].inputs:
-        if key in out:
-            value = out[key]  # a torch tensor has new_zeros (the runtime never imports torch)
-            out[key] = value.new_zeros(value.shape) if hasattr(value, "new_zeros") else np.zeros_like(value)
-    return out
