@@ -224,7 +224,15 @@ class TorchRunner(Runner):
             result = self._call(self._tensors(feeds))
         if isinstance(result, dict):
             result = tuple(result[n] for n in self._outputs)
-        return {n: r.float().numpy() for n, r in zip(self._outputs, result)}
+        out = {n: r.float().numpy() for n, r in zip(self._outputs, result)}
+        if self.mode == "compile-bf16":
+            # Autocast runs the softmax in BF16 (8-bit mantissa): twelve weights then sum to 1 within only
+            # ~4e-3, which the runtime's output checks refuse (1e-3). A BF16 deployment renormalises the
+            # weights in float32; so does this peer (a few microseconds, inside the timed call).
+            for name in ("ego_pi", "nbr_pi"):
+                if name in out:
+                    out[name] = out[name] / out[name].sum(axis=-1, keepdims=True)
+        return out
 
     def deactivate_impl(self) -> None:
         self._fn = None

@@ -158,7 +158,7 @@ class SampleWriter:
             raise DataError(f"sample lacks fields {missing}")
         values = {}
         for name, (dtype, shape) in self.fields.items():
-            value = np.asarray(sample[name]) if name in sample else np.full(shape, FIELD_DEFAULTS[name])
+            value = np.asarray(sample[name]) if name in sample else np.full(shape, FIELD_DEFAULTS[name], dtype=dtype)
             if value.shape != shape:
                 raise DataError(f"sample field {name!r} has shape {value.shape}, expected {shape}")
             if not np.can_cast(value.dtype, dtype, "same_kind"):

@@ -7,6 +7,7 @@ The same sequence as scripts/main_job.sh, at a size that runs in the default sui
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -34,9 +35,10 @@ def job(tmp_path_factory):
     fp32 = work / "bundles" / "noseg-fp32"
     int8 = work / "bundles" / "egoonly-int8"
     run("plop-export", str(ckpt), "--out", str(fp32), "--no-seg", "--eval-data", str(data), "--quiet")
-    # The accuracy gate is exercised on a trained checkpoint elsewhere; six steps from scratch are not one.
+    # The accuracy gate is exercised on a trained checkpoint elsewhere; six steps from scratch are not one
+    # (their mixture weights are near uniform, so INT8 flips top modes): measured and recorded, not gated.
     run("plop-export", str(ckpt), "--out", str(int8), "--ego-only", "--int8", "--calib", str(data),
-        "--calib-samples", "8", "--eval-data", str(data), "--max-accuracy-loss", "1000", "--quiet")
+        "--calib-samples", "8", "--eval-data", str(data), "--report-only", "accuracy,branches,sensitivity", "--quiet")
     return {"work": work, "data": data, "ckpt": ckpt, "fp32": fp32, "int8": int8}
 
 
@@ -98,7 +100,7 @@ def test_bench_report_has_every_field(job):
     md = job["work"] / "bench.md"
     png = job["work"] / "bench.png"
     proc = run("plop-bench", str(job["fp32"]), str(job["int8"]), "--fps", "--engine", "onnxruntime,openvino",
-               "--threads", "2", "--cores", "0", "--data", str(job["data"]), "--duration", "0.5", "--warmup", "0.2",
+               "--threads", "2", "--cores", str(min(os.sched_getaffinity(0))), "--data", str(job["data"]), "--duration", "0.5", "--warmup", "0.2",
                "--frames", "30", "--vs-torch", str(job["ckpt"]), "--json", str(out), "--markdown", str(md),
                "--plot", str(png), "--no-progress")
     assert "e2e FPS" in proc.stdout
