@@ -458,8 +458,8 @@ def _engine_label(r: dict[str, Any]) -> str:
 
 
 def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
-    head = ["bundle", "engine", "thr", "e2e FPS", "e2e spread", "p50 ms", "p99 ms", "engine FPS", "eng spread",
-            "tick ms = pre + engine + checks + post + other", "x eager", "x compile", "x pt2e", "kernel", "roofline",
+    head = ["bundle", "engine", "thr", "e2e FPS", "e2e spread", "e2e p50 / p90 / p99 ms", "engine FPS", "eng spread",
+            "engine p50 / p90 / p99 ms", "tick ms = pre + engine + checks + post + other", "x eager", "x compile", "x pt2e", "kernel", "roofline",
             "clock GHz", "compile s", "1st ms", "RSS MB", "load", "notes"]
     from .engine_kernels import main_primitive
 
@@ -481,8 +481,8 @@ def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
         if r.get("engine_settings", {}).get("compile", {}).get("stable") is False:
             notes.append("still recompiling after warm-up")
         load = r.get("load_average", {}).get("before")
-        rows.append([_label(r), _engine_label(r), str(r["threads"]), f(e2e, "fps"), spread(e2e), f(e2e, "p50_ms"),
-                     f(e2e, "p99_ms"), f(eng, "fps"), spread(eng), _tick_text(e2e),
+        rows.append([_label(r), _engine_label(r), str(r["threads"]), f(e2e, "fps"), spread(e2e), _percentiles(e2e),
+                     f(eng, "fps"), spread(eng), _percentiles(eng), _tick_text(e2e),
                      f(e2e or eng, "x_torch_eager", "{:.2f}"), f(e2e or eng, "x_torch_compile_bf16", "{:.2f}"),
                      f(e2e or eng, "x_torch_pt2e_int8", "{:.2f}"),
                      main_primitive(k) if k and "error" not in k else "-",
@@ -494,11 +494,28 @@ def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     return head, rows
 
 
-def _tick_text(e2e: dict[str, Any]) -> str:
-    """The tick and its parts (:data:`TICK_PARTS`), e.g. "13.21 = 4.02 + 5.90 + 0.11 + 0.42 + 0.06"."""
-    if e2e.get("tick_ms") is None:
+def _percentiles(d: dict[str, Any]) -> str:
+    """p50 / p90 / p99 latency of one mode, ms ("-" where not measured)."""
+    if d.get("p50_ms") is None:
         return "-"
-    return f"{e2e['tick_ms']:.2f} = " + " + ".join(f"{e2e[k]:.2f}" for k in TICK_PARTS)
+    return " / ".join(f"{d[k]:.1f}" if d.get(k) is not None else "-" for k in ("p50_ms", "p90_ms", "p99_ms"))
+
+
+# In the tick column: the checks and what lies outside step's clock together, from a report written
+# before the tick's parts were split (it has pre, engine and post, and the mean tick).
+UNSPLIT_NOTE = "[x] in the tick column: checks + other together (a report written before they were split)"
+
+
+def _tick_text(e2e: dict[str, Any]) -> str:
+    """The tick and its parts (:data:`TICK_PARTS`), e.g. "13.21 = 4.02 + 5.90 + 0.11 + 0.42 + 0.06"; for an
+    older report, the mean tick with checks and other together in brackets (:data:`UNSPLIT_NOTE`)."""
+    if e2e.get("tick_ms") is not None:
+        return f"{e2e['tick_ms']:.2f} = " + " + ".join(f"{e2e[k]:.2f}" for k in TICK_PARTS)
+    if all(e2e.get(k) is not None for k in ("mean_ms", "preprocess_ms", "engine_ms", "postprocess_ms")):
+        rest = e2e["mean_ms"] - e2e["preprocess_ms"] - e2e["engine_ms"] - e2e["postprocess_ms"]
+        return (f"{e2e['mean_ms']:.2f} = {e2e['preprocess_ms']:.2f} + {e2e['engine_ms']:.2f} + [{rest:.2f}] + "
+                f"{e2e['postprocess_ms']:.2f}")
+    return "-"
 
 
 def isa_cap_note(cpu: dict[str, Any]) -> str | None:
@@ -542,6 +559,8 @@ def format_markdown(report: dict[str, Any]) -> str:
              *(f"{note}.\n" for note in (isa_cap_note(cpu),) if note),
              "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
+    if any("[" in r[head.index("tick ms = pre + engine + checks + post + other")] for r in rows):
+        lines += ["", UNSPLIT_NOTE + "."]
     return "\n".join(lines) + "\n"
 
 
