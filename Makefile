@@ -15,7 +15,7 @@ TORCH_VARIANT ?= cpu
 TORCH_INDEX ?= https://download.pytorch.org/whl/$(TORCH_VARIANT)
 TORCH_REQ := torch==$(TORCH_VERSION)$(if $(TORCH_VARIANT),+$(TORCH_VARIANT))
 
-.PHONY: setup all test test-slow soak bench edge edge-table clean
+.PHONY: setup all test test-slow soak bench vgg-widths edge edge-table clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -52,13 +52,21 @@ test-slow: setup
 soak: setup
 	$(BIN)/plop-soak $(WORK)/bundles/small-noseg-int8 --data $(WORK)/data --steps 20000 --json $(WORK)/soak.json
 
-# The paper-preset benchmark matrix (after `make all`): writes benchmarks/RESULTS.md.
+# The paper-preset benchmark matrix (after `make all`): this machine's reports in benchmarks/machines/<kind>/,
+# then benchmarks/RESULTS.md (one section per machine kind measured).
 # The PT2E INT8 torch peer needs torchao (PT2E moved there from torch.ao); a benchmark-only package,
 # so it is installed here, not declared by the project.
 TORCHAO_REQ ?= torchao==0.18.0
 bench: setup
 	$(BIN)/python -c 'import torchao' 2>/dev/null || $(BIN)/pip install "$(TORCHAO_REQ)"
 	BIN=$(BIN) benchmarks/run_paper.sh $(WORK)
+
+# The VGG16 family at the widths plop-compress gives at ratio 0 / 0.25 / 0.5 / 0.75, BEV encoder narrowed too, random
+# weights, INT8, on 2 pinned cores (after `make all`; speed only): this machine's vgg_widths.json and RESULTS.md.
+vgg-widths: setup
+	BIN=$(BIN) scripts/paper_data.sh $(WORK) paper
+	$(BIN)/python -m benchmarks.vgg_widths --data $(WORK)/paper/data --work $(WORK)/vgg-widths
+	$(BIN)/python -m benchmarks.write_results
 
 # The edge preset (issue 11) at 224 x 400 on 2 cores, 21 minutes on 2 AMX cores (18 of them training) (after `make all`):
 # WORK/edge/edge.pt and its test-split report beside constant velocity.
@@ -67,7 +75,7 @@ edge: setup
 
 # The issue-11 table (after `make edge`): prune at 25/50/75 % (distilled and plain), score on the test
 # split, export INT8 bundles, plop-bench natively and with oneDNN capped to AVX-512 VNNI / AVX2
-# (a CPU without AMX): benchmarks/EDGE.md and benchmarks/edge.png. About 45 minutes on 2 cores (44 measured, with the seed repeats).
+# (a CPU without AMX; kernel-level estimates): this machine's benchmarks/machines/<kind>/edge/, then benchmarks/EDGE.md. About 45 minutes on 2 cores (44 measured, with the seed repeats).
 edge-table: setup
 	BIN=$(BIN) benchmarks/run_edge.sh $(WORK)
 

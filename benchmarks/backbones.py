@@ -56,7 +56,9 @@ def macs(config: PLOPConfig, variant: str = "no-seg") -> int:
     return report.flops_after // 2
 
 
-def export(config: PLOPConfig, data: Path, out: Path, variant: str = "no-seg") -> Path:
+def export(config: PLOPConfig, data, out: Path, variant: str = "no-seg") -> Path:
+    """A random-weight model of ``config`` as a static INT8 bundle (the default recipe), calibrated on ``data``
+    (a dataset folder or a SampleSource), its accuracy gate relaxed (speed only)."""
     import torch
 
     from plop_deploy.model import PLOP
@@ -64,8 +66,9 @@ def export(config: PLOPConfig, data: Path, out: Path, variant: str = "no-seg") -
 
     torch.manual_seed(0)
     model = PLOP(config).eval()
-    return export_bundle(model, out, variant=variant, precision="int8", recipe="static-qdq", calib_data=str(data),
-                         calib_samples=16, eval_data=str(data), eval_samples=8, max_accuracy_loss=1000.0,
+    data = str(data) if isinstance(data, (str, Path)) else data
+    return export_bundle(model, out, variant=variant, precision="int8", recipe="static-qdq", calib_data=data,
+                         calib_samples=16, eval_data=data, eval_samples=8, max_accuracy_loss=1000.0,
                          min_top_mode_agreement=0.0, progress=False)
 
 

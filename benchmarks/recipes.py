@@ -1,7 +1,10 @@
 """The INT8 recipe matrix: recipe x engine x ISA, engine time and the kernels that ran.
 
-    python -m benchmarks.recipes --config paper --variant no-seg --out benchmarks/recipes.json \\
+    python -m benchmarks.recipes --config paper --variant no-seg [--out JSON] \\
         --markdown benchmarks/RECIPES.md [--checkpoint CKPT] [--calib DATA] [--repeats 3] [--runs 10]
+
+The JSON goes to this machine's folder by default (benchmarks/machines/<kind>/recipes.json, :mod:`benchmarks.cpu_kind`),
+where RESULTS.md tables it in that machine's section.
 
 One FP32 graph (the checkpoint pruned to the variant, or a seeded initialisation of the config:
 speed does not depend on the weights) is quantised with each recipe of :data:`RECIPES` (the
@@ -27,7 +30,6 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
 # name -> QuantConfig overrides; the first is the default recipe of plop_export.quantize.
 RECIPES = {
     "u8-asym-perchannel (default)": {"activation_type": "quint8", "activation_symmetric": False, "per_channel": True},
@@ -238,7 +240,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--work", default=None, help="folder for the graphs (default: a temporary one)")
     p.add_argument("--reuse", action="store_true", help="time the graphs already in --work (no re-quantisation)")
-    p.add_argument("--out", default=str(HERE / "recipes.json"))
+    p.add_argument("--out", default=None, help="the report (default: this machine's folder, recipes.json)")
     p.add_argument("--markdown", default=None)
     args = p.parse_args()
     from plop_runtime.tools.sysinfo import cpu_info
@@ -260,7 +262,11 @@ def main() -> None:
                 command="python -m benchmarks.recipes " + " ".join(sys.argv[1:]),
                 created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     report = {"meta": meta, "rows": rows}
-    Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    from . import cpu_kind  # here, not at the top: the timing children run this file as a script
+
+    out = Path(args.out) if args.out else cpu_kind.folder(cpu) / "recipes.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
     if args.markdown:
         Path(args.markdown).write_text(markdown(report))
 

@@ -2,8 +2,12 @@
 # The issue-11 speed/accuracy table: the trained edge model (`make edge`), channel-pruned at 25 / 50 /
 # 75 % with distilled and plain fine-tuning, each scored on the test split, exported as INT8 bundles
 # and measured end to end on 2 pinned cores with ONNX Runtime and OpenVINO: natively, and with
-# oneDNN capped to AVX-512 VNNI and to AVX2 (`plop-bench --max-isa`), the kernels a CPU without AMX
-# runs. Writes benchmarks/EDGE.md and benchmarks/edge.png; everything it builds goes under WORK/edge.
+# oneDNN capped to each ISA of CAPS (`plop-bench --max-isa`; default: AVX512_CORE_VNNI and AVX2 on an
+# AMX machine, AVX2 on an AVX-512 VNNI one, none below), kernel-level estimates of CPUs with fewer
+# instructions, read against no target. The reports are copied into this machine's folder,
+# benchmarks/machines/<ISA class>-<CPU model>/edge/ (benchmarks/cpu_kind.py, with edge.png), then
+# benchmarks/EDGE.md is rewritten, one section per machine folder: a run adds or replaces this machine's
+# section and keeps the others. Everything it builds goes under WORK/edge.
 #
 #   benchmarks/run_edge.sh [WORK_DIR]      (after `make edge`; `make edge-table`)
 #
@@ -26,6 +30,11 @@ REPEATS=${REPEATS:-3}
 CALIB_SAMPLES=${CALIB_SAMPLES:-32}
 [ -f "$EDGE/edge.pt" ] || { echo "no $EDGE/edge.pt: run make edge first" >&2; exit 2; }
 mkdir -p "$EDGE/bundles"
+DEST=$("$BIN/python" -m benchmarks.cpu_kind folder)   # this machine's reports (made if missing)
+ISA=$("$BIN/python" -m benchmarks.cpu_kind isa)
+case $ISA in amx) DEFAULT_CAPS="AVX512_CORE_VNNI AVX2" ;; avx512*) DEFAULT_CAPS="AVX2" ;; *) DEFAULT_CAPS="" ;; esac
+CAPS=${CAPS-$DEFAULT_CAPS}
+echo "=== reports of this machine ($ISA) go to $DEST/edge; capped estimates: ${CAPS:-none}"
 
 evaluate() {  # name checkpoint
     [ -f "$EDGE/eval-$1.json" ] || "$BIN/plop-eval" --data "$PDATA" --checkpoint "$2" --split test \
@@ -78,9 +87,9 @@ bench() {  # json-name engines [plop-bench flags]
     "$BIN/plop-bench" "${bundles[@]}" --fps --engine "$engines" --threads 2 --cores 0,1 --data "$PDATA" \
         --duration "$DURATION" --warmup "$WARMUP" --repeats "$REPEATS" --json "$EDGE/$out.json" --no-progress "$@"
 }
+rm -f "$EDGE"/bench-*.json   # an earlier run's (other caps) must not join this one's reports
 bench bench-native onnxruntime,openvino
-bench bench-avx512vnni openvino --max-isa AVX512_CORE_VNNI
-bench bench-avx2 openvino --max-isa AVX2
+for cap in $CAPS; do bench "bench-$(echo "$cap" | tr 'A-Z' 'a-z')" openvino --max-isa "$cap"; done
 echo "=== load after: $(cut -d' ' -f1-3 /proc/loadavg)"
-"$BIN/python" -m benchmarks.edge_table --work "$WORK" --out benchmarks/EDGE.md \
+"$BIN/python" -m benchmarks.edge_table --collect "$WORK" --machine "$DEST" \
     --command "benchmarks/run_edge.sh $WORK (STEPS=$STEPS)"

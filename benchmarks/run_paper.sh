@@ -6,9 +6,12 @@
 # recompiling) and PT2E INT8 + torch.compile of the same checkpoint in the same run. Every case is
 # measured in 3 alternating windows (median and spread), with the kernels that ran, the roofline
 # fraction and the load average; then each default INT8 bundle's convolutions timed alone against the
-# same ones in the graph (benchmarks/conv_ceiling.py: is the engine the limit?). Writes
-# benchmarks/RESULTS.md, benchmarks/results.json, benchmarks/ceiling.json and benchmarks/fps.png;
-# everything it builds goes under WORK_DIR/paper.
+# same ones in the graph (benchmarks/conv_ceiling.py: is the engine the limit?). The reports go to this
+# machine's folder, benchmarks/machines/<ISA class>-<CPU model>/ (benchmarks/cpu_kind.py): results.json,
+# results_auto.json, results_capped.json (AMX machines only: a kernel-level estimate of a CPU without AMX),
+# ceiling.json and fps.png; then benchmarks/RESULTS.md is rewritten, one section per machine folder, so a
+# run adds or replaces this machine's section and keeps the others. Everything it builds goes under
+# WORK_DIR/paper.
 #
 #   benchmarks/run_paper.sh [WORK_DIR]      (after `make all`, which makes WORK_DIR/data)
 #
@@ -34,6 +37,10 @@ CALIB_SAMPLES=${CALIB_SAMPLES:-32}
 #   BUNDLES="no-seg-int8 no-seg-int8-s8asym ego-only-int8 full-int8 no-seg-fp32" benchmarks/run_paper.sh
 BUNDLES=${BUNDLES:-"full-fp32 full-int8 no-seg-fp32 no-seg-int8 no-seg-int8-s8asym ego-only-fp32 ego-only-int8"}
 mkdir -p "$PAPER/bundles"
+DEST=$("$BIN/python" -m benchmarks.cpu_kind folder)   # this machine's reports (made if missing)
+ISA=$("$BIN/python" -m benchmarks.cpu_kind isa)
+NOAMX=${NOAMX:-$([ "$ISA" = amx ] && echo 1 || echo 0)}   # the capped estimate below: on AMX machines by default
+echo "=== reports of this machine ($ISA) go to $DEST"
 BIN=$BIN "$(dirname "$0")/../scripts/paper_data.sh" "$WORK" paper
 
 echo "=== paper-preset checkpoint (a few steps; timing only)"
@@ -65,30 +72,28 @@ echo "=== plop-bench (load before: $(cut -d' ' -f1-3 /proc/loadavg))"
     --fps --engine onnxruntime,openvino --threads 2 --cores 0,1 --data "$PDATA" \
     --duration "$DURATION" --warmup "$WARMUP" --repeats "$REPEATS" --vs-torch "$PAPER/paper.pt" \
     --torch-peers torch-eager,torch-compile-bf16,torch-pt2e-int8 \
-    --json benchmarks/results.json --markdown "$PAPER/bench.md" --plot benchmarks/fps.png
+    --json "$DEST/results.json" --markdown "$PAPER/bench.md" --plot "$DEST/fps.png"
 echo "=== engine=auto on the default INT8 bundles: what it picks, and what that costs end to end"
 "$BIN/plop-bench" "${int8_default[@]}" \
     --fps --engine auto --threads 2 --cores 0,1 --data "$PDATA" --duration "$DURATION" --warmup "$WARMUP" \
-    --repeats "$REPEATS" --json benchmarks/results_auto.json
-capped=()
-if [ -f "$PAPER/bundles/no-seg-int8/plop.json" ] && [ "${NOAMX:-1}" = "1" ]; then
-    # A CPU without AMX (AVX-512 VNNI + BF16, e.g. an AMD EPYC Zen 4), emulated on this one: oneDNN (OpenVINO,
-    # torch) capped to AVX512_CORE_BF16 in a run of its own, for issue 12's roofline and torch.compile targets
-    # there. NOAMX=0 skips it.
-    echo "=== without AMX (oneDNN capped to AVX512_CORE_BF16): no-seg INT8 against the torch peers"
+    --repeats "$REPEATS" --json "$DEST/results_auto.json"
+# The kernels of a CPU without AMX (AVX-512 VNNI + BF16, as an AMD EPYC Zen 4 has), on an AMX machine: oneDNN
+# (OpenVINO, torch) capped to AVX512_CORE_BF16 in a run of its own. A kernel-level estimate, labelled so and
+# read against no target (a real CPU of that kind is measured by this script on it). NOAMX=0 skips it;
+# it runs by default on AMX machines only (elsewhere the cap is the CPU itself, or above it).
+rm -f "$DEST/results_capped.json"
+if [ -f "$PAPER/bundles/no-seg-int8/plop.json" ] && [ "$NOAMX" = "1" ]; then
+    echo "=== a kernel-level estimate without AMX (oneDNN capped to AVX512_CORE_BF16): no-seg INT8 against the torch peers"
     "$BIN/plop-bench" "$PAPER/bundles/no-seg-int8" --fps --engine onnxruntime,openvino --threads 2 --cores 0,1 \
         --data "$PDATA" --duration "$DURATION" --warmup "$WARMUP" --repeats "$REPEATS" --vs-torch "$PAPER/paper.pt" \
-        --torch-peers torch-compile-bf16,torch-pt2e-int8 --max-isa AVX512_CORE_BF16 --json benchmarks/results_noamx.json
-    capped=(--capped benchmarks/results_noamx.json)
+        --torch-peers torch-compile-bf16,torch-pt2e-int8 --max-isa AVX512_CORE_BF16 --json "$DEST/results_capped.json"
 fi
-ceiling=()
+rm -f "$DEST/ceiling.json"
 if [ ${#int8_default[@]} -gt 0 ] && [ "${CEILING:-1}" = "1" ]; then
     # Is the engine the limit? Each INT8 convolution cut out and timed alone against the same one in the graph
     # (about 10 s a bundle; CEILING=0 skips it).
     echo "=== the default INT8 bundles' convolutions, in the graph and alone (benchmarks/conv_ceiling.py)"
-    "$BIN/python" -m benchmarks.conv_ceiling "${int8_default[@]}" --data "$PDATA" --json benchmarks/ceiling.json > /dev/null
-    ceiling=(--ceiling benchmarks/ceiling.json)
+    "$BIN/python" -m benchmarks.conv_ceiling "${int8_default[@]}" --data "$PDATA" --json "$DEST/ceiling.json" > /dev/null
 fi
 echo "=== load after: $(cut -d' ' -f1-3 /proc/loadavg)"
-"$BIN/python" -m benchmarks.write_results benchmarks/results.json --auto benchmarks/results_auto.json \
-    --recipes benchmarks/recipes.json --out benchmarks/RESULTS.md --command "benchmarks/run_paper.sh $WORK" "${capped[@]}" "${ceiling[@]}"
+"$BIN/python" -m benchmarks.write_results --machine "$DEST" --command "benchmarks/run_paper.sh $WORK"

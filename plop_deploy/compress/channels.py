@@ -222,7 +222,9 @@ def importance(model: PLOP, group: Group) -> torch.Tensor:
     return score
 
 
-def _shrink(width: int, ratio: float, multiple: int) -> int:
+def shrink_width(width: int, ratio: float, multiple: int = 8) -> int:
+    """``width`` channels less about ``ratio`` of them, rounded to ``multiple`` where the width allows it
+    (at least ``multiple``); a width under 2 x ``multiple`` is rounded to whole channels (at least 1)."""
     kept = width * (1.0 - ratio)
     if width >= 2 * multiple:
         return max(multiple, multiple * round(kept / multiple))
@@ -236,9 +238,9 @@ def narrower_config(config: PLOPConfig, ratio: float, multiple: int = 8) -> PLOP
         raise PruneChannelsError(f"the pruning ratio must be in [0, 1), got {ratio}; 0.5 removes half the channels")
     return config.replace(
         name=f"{config.name}-p{round(100 * ratio)}",
-        image_widths=tuple(_shrink(w, ratio, multiple) for w in config.image_widths),
-        image_code_channels=_shrink(config.image_code_channels, ratio, multiple),
-        seg_widths=tuple(_shrink(w, ratio, multiple) for w in config.seg_widths))
+        image_widths=tuple(shrink_width(w, ratio, multiple) for w in config.image_widths),
+        image_code_channels=shrink_width(config.image_code_channels, ratio, multiple),
+        seg_widths=tuple(shrink_width(w, ratio, multiple) for w in config.seg_widths))
 
 
 def slice_weights(model: PLOP, keep: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
