@@ -38,7 +38,7 @@ def _guard(run: Callable[[argparse.Namespace], None], parser: argparse.ArgumentP
 def _train_parser() -> argparse.ArgumentParser:
     from .data.augment import AUGMENTATIONS
     from .train import PRECISIONS
-    from .loss import OBJECTIVES, PI_SOURCES, LossConfig
+    from .loss import MEAN_SOURCES, OBJECTIVES, PI_SOURCES, LossConfig
 
     p = argparse.ArgumentParser(prog="plop-train", description="Train PLOP on a dataset directory's samples.")
     p.add_argument("--data", required=True, help="dataset directory (with samples/ built for the config)")
@@ -48,13 +48,14 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint beside --out")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=None,
-                   help="default: per preset (paper 1e-5, small and tiny 3e-3, custom 1e-3)")
+                   help="default: per preset (plop_deploy.train.DEFAULT_LR: paper 1e-5, small and edge 2e-3, tiny "
+                        "3e-3; custom 1e-3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps in total")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--loss", default=LossConfig.objective, choices=sorted(OBJECTIVES),
-                   help="trajectory objective: 'paper' (Eq. 1: per-step, per-axis mixtures, the default) or "
-                        "'trajectory' (one mixture over whole trajectories)")
+                   help="trajectory objective: 'paper' (Eq. 1: per-step, per-axis mixtures) or 'trajectory' (one "
+                        "mixture over whole trajectories, the default)")
     p.add_argument("--mode-weight", type=float, default=LossConfig.mode_weight,
                    help="weight of the best-mode cross-entropy on the mixture weights (0 disables it)")
     p.add_argument("--top-weight", type=float, default=LossConfig.top_weight,
@@ -63,6 +64,13 @@ def _train_parser() -> argparse.ArgumentParser:
                    help="metres: 0 trains pi on the min-ADE mode, > 0 on softmax(-ADE / M) over the modes")
     p.add_argument("--anchor-weight", type=float, default=LossConfig.anchor_weight,
                    help="weight of mode 0's own trajectory NLL on every agent (a point-estimate mode; 0 disables)")
+    p.add_argument("--means", default=LossConfig.means, choices=MEAN_SOURCES,
+                   help="what trains the mode means: 'mixture' (the trajectory objective) or 'wta' (winner takes "
+                        "all: each agent's closest mode regressed onto its future; the objective then trains the "
+                        "sigmas, and --anchor-weight regresses mode 0 onto every future)")
+    p.add_argument("--aux-weight", type=float, default=LossConfig.aux_weight,
+                   help="weight of the situation heads' losses (the light ahead from the camera, the leader from "
+                        "the BEV; needs a config with aux_heads and samples with ground truth; 0 disables)")
     p.add_argument("--pi-from", default=LossConfig.pi_from, choices=PI_SOURCES,
                    help="what trains the mixture weights: 'mixture' (the objective, plus the best-mode term) or "
                         "'best_mode' (the best-mode term only; the objective sees them detached)")
@@ -100,7 +108,8 @@ def _run_train(args: argparse.Namespace) -> None:
                    loss_config=LossConfig(objective=args.loss, mode_weight=args.mode_weight,
                                           pi_from=args.pi_from, top_weight=args.top_weight,
                                           mode_temperature=args.mode_temperature,
-                                          anchor_weight=args.anchor_weight))
+                                          anchor_weight=args.anchor_weight, means=args.means,
+                                          aux_weight=args.aux_weight))
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun every rank returns; one prints
         print(f"trained {result['step']} steps ({result['epoch']} epoch(s), {result['precision']}) in "
               f"{result['seconds']:.1f} s; "

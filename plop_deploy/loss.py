@@ -48,6 +48,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -57,6 +58,7 @@ from plop_runtime.errors import ConfigError
 
 LOSS_CONFIG_VERSION = 1
 PI_SOURCES = ("mixture", "best_mode")
+MEAN_SOURCES = ("mixture", "wta")
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -72,7 +74,12 @@ class LossConfig:
     metres; 0 makes the best-mode term a cross-entropy on the argmin-ADE mode, tau > 0 on the soft
     target softmax(-ADE_k / tau), whose optimum ranks first the mode with the smallest expected
     (soft) error rather than the one most often best; anchor_weight: weight of mode 0's own
-    trajectory NLL on every agent, which makes mode 0 a point estimate (0 disables it).
+    trajectory NLL on every agent, which makes mode 0 a point estimate (0 disables it); means: what
+    trains the mode means, "mixture" (the objective) or "wta" (winner takes all: each agent's closest
+    mode is regressed onto its future, :func:`mode_sq_error`, and the objective sees the means detached,
+    so it trains the sigmas; the anchor term is then mode 0's squared error on every agent); aux_weight:
+    weight of the situation heads' losses (:func:`situation_loss`; needs config.aux_heads and samples
+    with ground truth, else 0).
     """
 
     objective: str = "trajectory"
@@ -81,6 +88,8 @@ class LossConfig:
     top_weight: float = 0.0
     mode_temperature: float = 0.0
     anchor_weight: float = 0.0
+    means: str = "mixture"
+    aux_weight: float = 0.0
     version: int = LOSS_CONFIG_VERSION
 
     def __post_init__(self) -> None:
@@ -88,12 +97,14 @@ class LossConfig:
             raise ConfigError(f"LossConfig version {self.version} is newer than {LOSS_CONFIG_VERSION}; upgrade plop-deploy")
         if self.objective not in OBJECTIVES:
             raise ConfigError(f"unknown loss objective {self.objective!r}; choose one of {sorted(OBJECTIVES)}")
-        for name in ("mode_weight", "top_weight", "mode_temperature", "anchor_weight"):
+        for name in ("mode_weight", "top_weight", "mode_temperature", "anchor_weight", "aux_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.pi_from not in PI_SOURCES:
             raise ConfigError(f"pi_from must be one of {list(PI_SOURCES)}, got {self.pi_from!r}")
+        if self.means not in MEAN_SOURCES:
+            raise ConfigError(f"means must be one of {list(MEAN_SOURCES)}, got {self.means!r}")
         if self.pi_from == "best_mode" and not self.mode_weight > 0:
             raise ConfigError("pi_from='best_mode' trains the weights by the best-mode term only: it needs "
                               f"mode_weight > 0, got {self.mode_weight}")
@@ -205,12 +216,62 @@ def mode_ce(coef: torch.Tensor, log_pi: torch.Tensor, future: torch.Tensor, mask
     return -(target * log_pi).sum(-1)  # (...)
 
 
+def mode_sq_error(coef: torch.Tensor, future: torch.Tensor, mask: torch.Tensor, *, dt: float,
+                  alpha_y: float) -> torch.Tensor:
+    """Mean squared error (..., K) of every mode's mean over the valid steps, m^2, the y error weighted
+    by ``alpha_y`` as in the NLL; 0 without a valid step. Missing steps may hold anything (NaN too)."""
+    valid = mask > 0.5  # (..., T)
+    mean = mode_means(coef, mask.shape[-1], dt).transpose(-1, -2)  # (..., K, T, 2)
+    target = torch.where(valid[..., None], future, torch.zeros_like(future))[..., None, :, :]  # (..., 1, T, 2)
+    err = (mean - target) ** 2  # (..., K, T, 2)
+    per_step = err[..., 0] + alpha_y * err[..., 1]  # (..., K, T)
+    count = valid.sum(-1, keepdim=True).clamp_min(1).to(per_step.dtype)  # (..., 1)
+    return (per_step * valid[..., None, :].to(per_step.dtype)).sum(-1) / count  # (..., K)
+
+
+def wta_error(coef: torch.Tensor, future: torch.Tensor, mask: torch.Tensor, *, dt: float,
+              alpha_y: float) -> torch.Tensor:
+    """Winner takes all: the squared error (...) of each agent's closest mode (by ADE, chosen without
+    gradient), the only mode whose mean this term moves."""
+    err = mode_sq_error(coef, future, mask, dt=dt, alpha_y=alpha_y)  # (..., K)
+    best = best_mode(coef, future, mask, dt=dt)  # (...)
+    return torch.gather(err, -1, best[..., None])[..., 0]
+
+
 def top_mode_nll(coef: torch.Tensor, sigma: torch.Tensor, log_pi: torch.Tensor, future: torch.Tensor,
                  mask: torch.Tensor, *, dt: float, alpha_y: float) -> torch.Tensor:
     """-log L of the highest-weight mode (chosen without gradient): (...)."""
     log_lik = _mode_log_likelihood(coef, sigma, future, mask, dt=dt, alpha_y=alpha_y)  # (..., K)
     top = log_pi.detach().argmax(-1)  # (...)
     return -torch.gather(log_lik, -1, top[..., None])[..., 0]  # (...)
+
+
+LIGHT_GAP_RANGE = 80.0  # m: a light beyond is "none" for the situation head (the truth's range)
+LEAD_RANGE = 60.0  # m: a leader beyond is absent for the situation head (the BEV reaches 60.5 m ahead)
+
+
+def situation_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The situation heads' losses (plop_deploy.model.SituationHeads) against the samples' ground truth:
+    ``aux_light`` the cross-entropy of the light-ahead class plus the squared error of its distance
+    (/ 20 m, where a light is ahead), ``aux_lead`` the binary cross-entropy of a leader within
+    :data:`LEAD_RANGE` plus the squared errors of its gap (/ 20 m), speed (/ 10 m/s) and acceleration
+    (/ 2 m/s^2) where there is one. Samples without ground truth (light_state -1, lead NaN) are left out;
+    a batch without any gives 0 (still in the graph)."""
+    light, lead = outputs["aux_light"], outputs["aux_lead"]  # (B, 5), (B, 4)
+    state = batch["light_state"].long()  # (B,) -1 unknown
+    known = (state >= 0).to(light.dtype)
+    ce = F.cross_entropy(light[:, :4], state.clamp_min(0), reduction="none")  # (B,)
+    gap = torch.nan_to_num(batch["light_gap"].to(light.dtype), nan=0.0, posinf=0.0)
+    has_light = ((state > 0) & (batch["light_gap"] < LIGHT_GAP_RANGE)).to(light.dtype)
+    light_loss = _masked_mean(ce, known) + _masked_mean((light[:, 4] - gap / 20.0) ** 2, has_light)
+    truth = batch["lead"].to(lead.dtype)  # (B, 3) gap, speed, accel
+    lead_known = torch.isfinite(truth[:, 1]).to(lead.dtype)  # NaN: no ground truth
+    present = (torch.nan_to_num(truth[:, 0], nan=np.inf) < LEAD_RANGE).to(lead.dtype)
+    bce = F.binary_cross_entropy_with_logits(lead[:, 0], present, reduction="none")
+    target = torch.nan_to_num(truth, nan=0.0, posinf=0.0) / truth.new_tensor([20.0, 10.0, 2.0])
+    lead_sq = ((lead[:, 1:] - target) ** 2).sum(-1)  # (B,)
+    lead_loss = _masked_mean(bce, lead_known) + _masked_mean(lead_sq, present * lead_known)
+    return {"aux_light": light_loss, "aux_lead": lead_loss}
 
 
 def log_weights(outputs: dict[str, torch.Tensor], who: str) -> torch.Tensor:
@@ -277,8 +338,9 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
     neighbour's current position, nbr_future_mask (B, N, T), nbr_mask (B, N), seg (B, H, W),
     has_seg (B,).
 
-    Returns scalars ``total = ego_nll + nbr_nll + mode_weight * (ego_mode + nbr_mode)
-    + top_weight * (ego_top + nbr_top) + config.seg_weight * seg_ce`` and each part.
+    Returns scalars ``total = ego_nll + nbr_nll [+ ego_wta + nbr_wta] + mode_weight * (ego_mode + nbr_mode)
+    + anchor_weight * (ego_anchor + nbr_anchor) + top_weight * (ego_top + nbr_top) + config.seg_weight
+    * seg_ce`` and each part (the wta parts with ``means="wta"``).
     """
     lc = LossConfig() if loss_config is None else loss_config
     nll = OBJECTIVES[lc.objective]
@@ -286,19 +348,28 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
     ego_mask, nbr_mask = agent_future_masks(batch, dtype)  # (B, T), (B, N, T)
     ego_log_pi = log_weights(outputs, "ego")  # (B, K)
     detach = lc.pi_from == "best_mode"
-    ego = nll(outputs["ego_coef"], outputs["ego_sigma"], ego_log_pi.detach() if detach else ego_log_pi,
+    wta = lc.means == "wta"  # the means are regressed (below); the objective trains the sigmas
+    ego_coef_nll = outputs["ego_coef"].detach() if wta else outputs["ego_coef"]
+    ego = nll(ego_coef_nll, outputs["ego_sigma"], ego_log_pi.detach() if detach else ego_log_pi,
               batch["ego_future"], ego_mask,
               dt=config.dt, alpha_y=config.alpha_y)  # (B,)
     ego_valid = has_future(ego_mask).to(dtype)  # (B,)
 
     nbr_log_pi = log_weights(outputs, "nbr")  # (B, N, K)
-    nbr = nll(outputs["nbr_coef"], outputs["nbr_sigma"], nbr_log_pi.detach() if detach else nbr_log_pi,
+    nbr_coef_nll = outputs["nbr_coef"].detach() if wta else outputs["nbr_coef"]
+    nbr = nll(nbr_coef_nll, outputs["nbr_sigma"], nbr_log_pi.detach() if detach else nbr_log_pi,
               batch["nbr_future"], nbr_mask,
               dt=config.dt, alpha_y=config.alpha_y)  # (B, N)
     nbr_valid = has_future(nbr_mask).to(dtype)  # (B, N)
 
     parts = {"ego_nll": _masked_mean(ego, ego_valid), "nbr_nll": _masked_mean(nbr, nbr_valid)}
     total = parts["ego_nll"] + parts["nbr_nll"]
+    if wta:
+        parts["ego_wta"] = _masked_mean(wta_error(outputs["ego_coef"], batch["ego_future"], ego_mask, dt=config.dt,
+                                                  alpha_y=config.alpha_y), ego_valid)
+        parts["nbr_wta"] = _masked_mean(wta_error(outputs["nbr_coef"], batch["nbr_future"], nbr_mask, dt=config.dt,
+                                                  alpha_y=config.alpha_y), nbr_valid)
+        total = total + parts["ego_wta"] + parts["nbr_wta"]
     if lc.mode_weight > 0:
         tau = lc.mode_temperature
         ego_ce = mode_ce(outputs["ego_coef"], ego_log_pi, batch["ego_future"], ego_mask, dt=config.dt,
@@ -312,9 +383,12 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
         anchor = {"ego": (outputs["ego_coef"], outputs["ego_sigma"], batch["ego_future"], ego_mask, ego_valid),
                   "nbr": (outputs["nbr_coef"], outputs["nbr_sigma"], batch["nbr_future"], nbr_mask, nbr_valid)}
         for who, (coef, sigma, future, mask, valid) in anchor.items():
-            log_lik = _mode_log_likelihood(coef[..., :1, :, :], sigma[..., :1, :, :], future, mask, dt=config.dt,
-                                           alpha_y=config.alpha_y)[..., 0]  # (...) mode 0
-            parts[f"{who}_anchor"] = _masked_mean(-log_lik, valid)
+            if wta:  # mode 0 regressed onto every future: the conditional mean
+                term = mode_sq_error(coef[..., :1, :, :], future, mask, dt=config.dt, alpha_y=config.alpha_y)[..., 0]
+            else:
+                term = -_mode_log_likelihood(coef[..., :1, :, :], sigma[..., :1, :, :], future, mask, dt=config.dt,
+                                             alpha_y=config.alpha_y)[..., 0]  # (...) mode 0
+            parts[f"{who}_anchor"] = _masked_mean(term, valid)
         total = total + lc.anchor_weight * (parts["ego_anchor"] + parts["nbr_anchor"])
     if lc.top_weight > 0:
         ego_top = top_mode_nll(outputs["ego_coef"], outputs["ego_sigma"], ego_log_pi, batch["ego_future"], ego_mask,
@@ -326,4 +400,8 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
         total = total + lc.top_weight * (parts["ego_top"] + parts["nbr_top"])
     parts["seg_ce"] = segmentation_ce(outputs["seg_logits"], batch["seg"], batch["has_seg"])
     total = total + config.seg_weight * parts["seg_ce"]
+    if lc.aux_weight > 0 and "aux_light" in outputs and "light_state" in batch and "lead" in batch:
+        aux = situation_loss(outputs, batch)
+        parts.update(aux)
+        total = total + lc.aux_weight * (aux["aux_light"] + aux["aux_lead"])
     return {"total": total, **parts}

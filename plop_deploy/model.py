@@ -246,6 +246,28 @@ class MixtureHead(nn.Module):
         return coef, sigma, logits
 
 
+class SituationHeads(nn.Module):
+    """Training-only heads on the sensor codes (config.aux_heads): the light ahead from the image code
+    (logits over :data:`AUX_LIGHT_CLASSES`, then its distance) and the leader from the BEV code (a
+    presence logit, then its gap, speed and acceleration). Each code is made to carry what only its
+    sensor shows; the trajectory heads read the same codes. Not part of any exported graph."""
+
+    def __init__(self, cfg: PLOPConfig, hidden: int = 64) -> None:
+        super().__init__()
+        self.light = nn.Sequential(nn.Linear(cfg.image_code, hidden), nn.ReLU(inplace=True),
+                                   nn.Linear(hidden, len(AUX_LIGHT_CLASSES) + 1))
+        self.lead = nn.Sequential(nn.Linear(cfg.bev_code, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 4))
+
+    def forward(self, img_code: torch.Tensor, bev_code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> aux_light (B, 5) [4 logits, distance / 20 m], aux_lead (B, 4) [presence logit, gap / 20 m,
+        speed / 10 m/s, acceleration / 2 m/s^2]."""
+        return self.light(img_code), self.lead(bev_code)
+
+
+# The light-ahead classes of the situation heads, the samples' light_state codes (plop_deploy.data.synth).
+AUX_LIGHT_CLASSES = ("none", "green", "yellow", "red")
+
+
 class SegDecoder(nn.Module):
     """U-Net decoder: from the coarsest image-encoder stage up to the input size, with a skip per stage."""
 
@@ -311,6 +333,8 @@ class PLOP(nn.Module):
                                        for _ in cfg.commands)
         self.nbr_head = MixtureHead((cfg.nbr_hidden, cfg.bev_code), cfg.nbr_fc, cfg)
         self.seg_decoder = SegDecoder(cfg)
+        self.situation = SituationHeads(cfg) if cfg.aux_heads else None
+        self.emit_aux = False  # training sets it (with config.aux_heads) to get aux_light / aux_lead
         self.register_buffer("command_ids", torch.arange(cfg.num_commands), persistent=False)
         # Adds a velocity to the linear (last) coefficient: v * e_lin, e_lin = (0, ..., 0, 1).
         e_lin = torch.zeros(cfg.degree)
@@ -401,6 +425,8 @@ class PLOP(nn.Module):
         if self.emit_log_pi:
             out["ego_log_pi"] = torch.log_softmax(ego_logits, dim=-1)  # (B, K)
             out["nbr_log_pi"] = torch.log_softmax(nbr_logits, dim=-1)  # (B, N, K)
+        if self.emit_aux and self.situation is not None:
+            out["aux_light"], out["aux_lead"] = self.situation(img_code, bev_code)  # (B, 5), (B, 4)
         return out
 
     def example_inputs(self, batch: int = 1, neighbours: int | None = None, seed: int = 0) -> dict[str, torch.Tensor]:

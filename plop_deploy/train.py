@@ -349,6 +349,7 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
     if not resume:
         scale_departures(model, departure_init)
     model.emit_log_pi = True  # the loss takes log-softmax weights: modes near 0 keep their gradient
+    model.emit_aux = loss_config.aux_weight > 0  # the situation heads' outputs (config.aux_heads)
     precision = resolve_precision(precision, device)
     optimizer = torch.optim.RAdam(model.parameters(), lr=lr, weight_decay=weight_decay,
                                   decoupled_weight_decay=weight_decay > 0)
@@ -449,8 +450,11 @@ def _run(d: _Dist, train_set: Dataset, val_set: Dataset | None, config: PLOPConf
                 score = selection_score(record["val"], config.num_modes)
             record["score"] = score
             history.append(record)
+            # The epoch line is the run's log: written with or without progress bars.
             if progress:
                 tqdm.write(_epoch_line(record, config))
+            else:
+                print(_epoch_line(record, config), flush=True)
             improved = math.isfinite(score) and score < best_score
             if improved:
                 best_score = score

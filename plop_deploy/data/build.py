@@ -29,7 +29,7 @@ from plop_runtime.stream import InputBuilder
 from plop_runtime.samples import read_json
 from plop_runtime.tracks import TrackFrame, clean_detections, log_ticks
 
-from .situations import light_ahead, situation
+from .situations import lead_ahead, light_ahead, situation
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +146,7 @@ def scene_samples(drive_log: DriveLog, config: PLOPConfig, stride: int) -> Itera
         }
         sample["situation"] = np.uint8(situation(sample, truth, i, cfg.dt))
         sample["light_state"], sample["light_gap"] = light_ahead(truth, i)
+        sample["lead"] = lead_ahead(truth, i)
         yield sample
 
 

@@ -27,7 +27,8 @@ class PLOPDataset(Dataset):
     Per sample: image float32 (3, H, W) normalised as the runtime does; bev float32 (5, F, X, Y);
     ego_past (P, 2), nbr_past (N, Pn, 2), nbr_mask (N,), ego_future (T, 2), ego_future_mask (T,),
     nbr_future (N, T, 2), nbr_future_mask (N, T), has_seg () float32; command (), seg (H, W),
-    nbr_track_id (N,) (-1 for empty rows), situation () (the strata bits), scene (), frame () int64.
+    nbr_track_id (N,) (-1 for empty rows), situation () (the strata bits), light_state (), scene (), frame ()
+    int64; light_gap (), lead (3,) float32 (NaN where the source has no ground truth).
     ``fields`` restricts what is loaded (default all).
     """
 

@@ -150,6 +150,16 @@ def light_ahead(truth: dict[str, np.ndarray] | None, frame: int) -> tuple[np.int
     return np.int8(truth["light_state"][frame]), np.float32(truth["light_gap"][frame])
 
 
+def lead_ahead(truth: dict[str, np.ndarray] | None, frame: int) -> np.ndarray:
+    """(gap m, speed m/s, acceleration m/s^2) float32 of the ego's leader at ``frame`` (gap inf: none within
+    the truth's range; all NaN: no ground truth), the samples' ``lead`` field."""
+    if truth is None:
+        return np.full(3, np.nan, np.float32)
+    if truth["lead_id"][frame] < 0:
+        return np.array([np.inf, 0.0, 0.0], np.float32)
+    return np.array([truth["lead_gap"][frame], truth["lead_speed"][frame], truth["lead_accel"][frame]], np.float32)
+
+
 def situation(sample: dict[str, np.ndarray], truth: dict[str, np.ndarray] | None, frame: int, dt: float) -> int:
     """The ``situation`` bits of one sample (the fields of plop_deploy.data.build's samples)."""
     bits = motion_tags(sample["ego_past"], sample["ego_future"], sample["ego_future_mask"], dt)

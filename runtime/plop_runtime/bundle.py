@@ -487,7 +487,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
         "ego_fc": _ints(1, 65536, n=2), "nbr_fc": _ints(1, 65536, n=2), "seg_widths": _ints(1, 8192, n=5),
         "sigma_min": _num(0.0, 1e3, exclusive=True), "coef_scale": _num(0.0, 1e6, exclusive=True),
         "track_scale": _num(0.0, 1e6, exclusive=True), "velocity_prior_steps": _int(0, 600),
-        "accel_prior_steps": _int(0, 300), "prior_mode": {"type": "boolean"},
+        "accel_prior_steps": _int(0, 300), "prior_mode": {"type": "boolean"}, "aux_heads": {"type": "boolean"},
         "alpha_y": _num(0.0, 1e6), "seg_weight": _num(0.0, 1e6), "gap_fill": {"type": "string", "enum": ["linear", "hold"]},
     },
 }
@@ -495,7 +495,7 @@ CONFIG_SCHEMA: dict[str, Any] = {
 # default, which is the graph such a bundle holds. A version-1 config names the image encoder's
 # widths vgg_widths / vgg_depths (read as VGG16), so neither form is required.
 _NOT_IN_OLD_BUNDLES = {"image_backbone", "image_widths", "image_depths", "image_expansion", "vgg_widths", "vgg_depths",
-                       "accel_prior_steps", "prior_mode"}
+                       "accel_prior_steps", "prior_mode", "aux_heads"}
 CONFIG_SCHEMA["required"] = sorted(set(CONFIG_SCHEMA["properties"]) - _NOT_IN_OLD_BUNDLES)
 
 _TENSOR = {

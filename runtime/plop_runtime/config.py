@@ -106,6 +106,10 @@ class PLOPConfig:
     # exactly; its sigmas and weight are learned), so the mixture always holds the physics baseline and the
     # weights can follow it where it is right (issue 24). False: every mode learns a departure.
     prior_mode: bool = False
+    # Training-only situation heads (issue 24): the light ahead read off the image code, the leader off the
+    # BEV code, supervised by the simulator's truth (LossConfig.aux_weight), so each sensor's code carries
+    # what only that sensor shows. Never exported (not a graph output); False: the network has none.
+    aux_heads: bool = False
     # Loss.
     alpha_y: float = 3.0
     seg_weight: float = 1.0
@@ -147,6 +151,7 @@ class PLOPConfig:
         need(self.accel_prior_steps == 0 or self.degree >= 2,
              "accel_prior_steps needs a polynomial degree >= 2 (accel_prior_steps=0: the constant-velocity prior)")
         need(isinstance(self.prior_mode, bool), f"prior_mode must be true or false, got {self.prior_mode!r}")
+        need(isinstance(self.aux_heads, bool), f"aux_heads must be true or false, got {self.aux_heads!r}")
         need(self.gap_fill in ("linear", "hold"), f"gap_fill must be 'linear' or 'hold', got {self.gap_fill!r}")
         need(self.image_resize in ("area", "linear"), f"image_resize must be 'area' or 'linear', got {self.image_resize!r}")
         need(all(w >= 1 for w in self.image_widths + self.bev_widths + self.seg_widths), "widths must be >= 1")

@@ -17,7 +17,9 @@ axes; nbr_future_mask float32 (N, T); nbr_track_id int64 (N,) the neighbours' tr
 empty rows); seg uint8 (H, W) class ids (0 where none); has_seg bool; situation uint8 the evaluation
 strata the sample belongs to, as bits (plop_deploy.data.situations; 128 = not tagged); light_state
 int8 and light_gap float32 the first light on the ego's route within 80 m (0 none, 1 green, 2 yellow,
-3 red; m from the front bumper; -1 and NaN where the source has no ground truth);
+3 red; m from the front bumper; -1 and NaN where the source has no ground truth); lead float32 (3,) the
+ego's leader on its route within 80 m: bumper gap m, speed m/s, acceleration m/s^2 (gap inf: none;
+NaN: no ground truth);
 scene int32 (index into the split's scene list in dataset.json); frame int32 (frame index in the
 scene's drive log). N = config.max_neighbours, rows beyond the present neighbours are zero with
 mask 0.
@@ -44,7 +46,7 @@ SHARD_SIZE = 256
 # written without them), which puts the sample in no situation stratum rather than in "free".
 # light_state / light_gap: the first light on the ego's route (plop_deploy.data.situations; -1 / NaN where the
 # source has no ground truth).
-FIELD_DEFAULTS = {"nbr_track_id": -1, "situation": 128, "light_state": -1, "light_gap": np.nan}
+FIELD_DEFAULTS = {"nbr_track_id": -1, "situation": 128, "light_state": -1, "light_gap": np.nan, "lead": np.nan}
 SPLITS = ("train", "val", "test")
 BUILD_HINT = "run `plop-data build --data DIR --config X`"
 
@@ -105,6 +107,7 @@ def sample_fields(config: PLOPConfig) -> dict[str, tuple[str, tuple[int, ...]]]:
         "situation": ("uint8", ()),
         "light_state": ("int8", ()),
         "light_gap": ("float32", ()),
+        "lead": ("float32", (3,)),
         "scene": ("int32", ()),
         "frame": ("int32", ()),
     }
@@ -310,6 +313,9 @@ class SampleReader:
             lost = sorted(set(expected) - set(names)) or sorted(set(names) - set(expected))
             raise DataError(f"{self.folder}: shards are not numbered 0..{len(names) - 1} (missing or stray: {lost[:3]}); "
                             f"a shard was lost, re-copy the dataset or {BUILD_HINT}")
+        # A sample set written before an optional field existed (FIELD_DEFAULTS: the strata, the ground
+        # truth of the situation heads) is read without it; readers check for it (``fields``).
+        self.fields = self._present_fields(self.fields)
         counts = [self._check_meta(d) for d in self._shard_dirs]
         self._offsets = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
         recorded = _recorded_count(self.dataset, key, split)
@@ -317,6 +323,17 @@ class SampleReader:
             raise DataError(f"{self.folder}: dataset.json records {recorded} {split} samples, the shards hold "
                             f"{int(self._offsets[-1])}; a shard is missing, re-copy the dataset or {BUILD_HINT}")
         self._arrays: list[dict[str, np.ndarray]] | None = None
+
+    def _present_fields(self, fields: dict[str, tuple[str, tuple[int, ...]]]) -> dict[str, tuple[str, tuple[int, ...]]]:
+        """``fields`` less the optional ones (:data:`FIELD_DEFAULTS`) that the first shard does not hold."""
+        if not self._shard_dirs:
+            return fields
+        meta_path = self._shard_dirs[0] / "shard.json"
+        try:
+            held = set(read_json(meta_path, "shard.json").get("dtypes", {}))
+        except (DataError, AttributeError):
+            return fields  # _check_meta reports the broken shard
+        return {k: v for k, v in fields.items() if k in held or k not in FIELD_DEFAULTS}
 
     def _check_meta(self, folder: Path) -> int:
         meta_path = folder / "shard.json"

@@ -85,6 +85,31 @@ def test_fields_and_shapes(built):
     assert sorted(int(s["frame"]) for s in (reader[i] for i in range(3))) == [19, 22, 25]
 
 
+def test_a_source_without_ground_truth_is_tagged_from_its_tracks_and_read_without_it(built):
+    """These hand-written logs carry no truth.npz (a real car's): the light fields say unknown, the strata
+    come from the motion, and a sample set written before the optional fields existed still reads."""
+    import shutil
+
+    root, _ = built
+    reader = SampleReader(root, "train")
+    sample = reader[0]
+    assert int(sample["light_state"]) == -1 and np.isnan(sample["light_gap"]) and np.isnan(sample["lead"]).all()
+    assert int(sample["situation"]) & 128 == 0  # tagged (from the ego's motion and the tracks)
+    old = root.parent / (root.name + "-old")
+    shutil.copytree(root, old, symlinks=True)
+    for shard in (old / "samples" / "64x112" / "train").iterdir():
+        meta = json.loads((shard / "shard.json").read_text())
+        for name in ("situation", "light_state", "light_gap", "lead"):
+            (shard / f"{name}.npy").unlink()
+            meta["dtypes"].pop(name), meta["shapes"].pop(name)
+            meta["fields"] = [f for f in meta.get("fields", []) if f != name]
+        (shard / "shard.json").write_text(json.dumps(meta))
+    legacy = SampleReader(old, "train")
+    assert "situation" not in legacy.fields and "bev" in legacy.fields
+    np.testing.assert_array_equal(legacy[0]["bev"], sample["bev"])
+    assert "situation" not in PLOPDataset(old, "train")[0]
+
+
 def test_dataset_json_and_splits_by_scene(built):
     root, _ = built
     meta = json.loads((root / "dataset.json").read_text())

@@ -280,3 +280,62 @@ def test_soft_best_mode_target() -> None:
     # A tiny temperature is the hard target.
     hard = plop_loss(out, batch, CFG, LossConfig(mode_weight=1.0, mode_temperature=1e-4))["ego_mode"].item()
     assert hard == pytest.approx(-math.log(0.25), rel=1e-6)
+
+
+def test_winner_takes_all_regresses_the_closest_mean_and_the_nll_trains_the_sigmas() -> None:
+    # Mode 0 off 0.5 m in x at every step (its squared error 0.25), mode 1 off 1 and 2 m: mode 0 is the
+    # closest, so only its mean moves; the mixture NLL sees the means detached (issue 24).
+    coef = torch.tensor([[[[1.5], [0.0]], [[2.0], [0.0]]]], requires_grad=True)  # (B, K, 2, D=1): x(t) = a t
+    out = _outputs([[[[0.0], [0.0]], [[0.0], [0.0]]]], [[0.5, 0.5]])
+    out["ego_coef"] = coef
+    sigma = torch.ones(1, 2, 2, 2, requires_grad=True)
+    out["ego_sigma"] = sigma
+    batch = _batch([[[1.0, 0.0], [2.0, 0.0]]])
+    lc = LossConfig(mode_weight=0.0, pi_from="mixture", means="wta")
+    loss = plop_loss(out, batch, CFG, lc)
+    assert loss["ego_wta"].item() == pytest.approx((0.5 ** 2 + 1.0 ** 2) / 2)  # x(1) = 1.5 vs 1, x(2) = 3 vs 2
+    loss["ego_nll"].backward(retain_graph=True)
+    assert coef.grad is None or float(coef.grad.abs().sum()) == 0.0  # the NLL moves no mean ...
+    assert float(sigma.grad.abs().sum()) > 0  # ... only the sigmas
+    loss["ego_wta"].backward()
+    assert float(coef.grad[0, 1].abs().sum()) == 0.0 and float(coef.grad[0, 0, 0].abs().sum()) > 0
+    from plop_deploy.loss import mode_sq_error
+
+    err = mode_sq_error(coef.detach(), batch["ego_future"], batch["ego_future_mask"], dt=1.0, alpha_y=3.0)
+    torch.testing.assert_close(err, torch.tensor([[0.625, (1.0 + 4.0) / 2]]))
+    # The anchor under wta is mode 0's squared error on every agent, whatever mode is closest.
+    anchored = plop_loss(out, batch, CFG, LossConfig(mode_weight=0.0, pi_from="mixture", means="wta", anchor_weight=1.0))
+    assert anchored["ego_anchor"].item() == pytest.approx(0.625)
+    with pytest.raises(ConfigError, match="means must be one of"):
+        LossConfig(means="median")
+
+
+def test_situation_heads_are_supervised_where_the_truth_is_known() -> None:
+    from plop_deploy.loss import situation_loss
+
+    light = torch.zeros(3, 5, requires_grad=True)  # uniform logits over none / green / yellow / red, distance 0
+    lead = torch.zeros(3, 4, requires_grad=True)
+    batch = {"light_state": torch.tensor([3, 0, -1]), "light_gap": torch.tensor([40.0, float("inf"), float("nan")]),
+             "lead": torch.tensor([[20.0, 10.0, -2.0], [float("inf"), 0.0, 0.0], [float("nan")] * 3])}
+    parts = situation_loss({"aux_light": light, "aux_lead": lead}, batch)
+    # Light: CE of uniform logits (log 4) over the two known samples, distance (40 / 20 - 0)^2 on the one light.
+    assert parts["aux_light"].item() == pytest.approx(math.log(4) + 4.0, rel=1e-6)
+    # Lead: BCE at logit 0 (log 2) over the two known, (1^2 + 1^2 + 1^2) on the one leader.
+    assert parts["aux_lead"].item() == pytest.approx(math.log(2) + 3.0, rel=1e-6)
+    (parts["aux_light"] + parts["aux_lead"]).backward()
+    assert float(light.grad[2].abs().sum()) == 0.0 and float(lead.grad[2].abs().sum()) == 0.0  # no truth: no pull
+    unknown = {"light_state": torch.tensor([-1]), "light_gap": torch.tensor([float("nan")]),
+               "lead": torch.full((1, 3), float("nan"))}
+    none = situation_loss({"aux_light": torch.zeros(1, 5), "aux_lead": torch.zeros(1, 4)}, unknown)
+    assert none["aux_light"].item() == 0.0 and none["aux_lead"].item() == 0.0
+
+
+def test_the_situation_heads_are_training_only() -> None:
+    cfg = PLOPConfig.preset("tiny").replace(aux_heads=True)
+    model = PLOP(cfg)
+    x = model.example_inputs(2, 3)
+    assert set(model(**x)) == set(model.output_names)  # the exported contract: no aux output
+    model.emit_aux = True
+    out = model(**x)
+    assert out["aux_light"].shape == (2, 5) and out["aux_lead"].shape == (2, 4)
+    assert PLOP(PLOPConfig.preset("tiny")).situation is None  # configs without the field: no heads
