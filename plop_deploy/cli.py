@@ -68,6 +68,9 @@ def _train_parser() -> argparse.ArgumentParser:
                    help="what trains the mode means: 'mixture' (the trajectory objective) or 'wta' (winner takes "
                         "all: each agent's closest mode regressed onto its future; the objective then trains the "
                         "sigmas, and --anchor-weight regresses mode 0 onto every future)")
+    p.add_argument("--nll-weight", type=float, default=LossConfig.nll_weight,
+                   help="weight of the trajectory objective (default 1; with --means wta it trains the sigmas "
+                        "only, and 0.01 keeps its large gradients from swamping the shared layers)")
     p.add_argument("--aux-weight", type=float, default=LossConfig.aux_weight,
                    help="weight of the situation heads' losses (the light ahead from the camera, the leader from "
                         "the BEV; needs a config with aux_heads and samples with ground truth; 0 disables)")
@@ -109,7 +112,7 @@ def _run_train(args: argparse.Namespace) -> None:
                                           pi_from=args.pi_from, top_weight=args.top_weight,
                                           mode_temperature=args.mode_temperature,
                                           anchor_weight=args.anchor_weight, means=args.means,
-                                          aux_weight=args.aux_weight))
+                                          aux_weight=args.aux_weight, nll_weight=args.nll_weight))
     if int(os.environ.get("RANK", "0")) == 0:  # under torchrun every rank returns; one prints
         print(f"trained {result['step']} steps ({result['epoch']} epoch(s), {result['precision']}) in "
               f"{result['seconds']:.1f} s; "

@@ -74,12 +74,14 @@ class LossConfig:
     metres; 0 makes the best-mode term a cross-entropy on the argmin-ADE mode, tau > 0 on the soft
     target softmax(-ADE_k / tau), whose optimum ranks first the mode with the smallest expected
     (soft) error rather than the one most often best; anchor_weight: weight of mode 0's own
-    trajectory NLL on every agent, which makes mode 0 a point estimate (0 disables it); means: what
+    trajectory NLL on every agent, which makes mode 0 a point estimate (mode 1 with config.prior_mode,
+    whose mode 0 is the prior; 0 disables it); means: what
     trains the mode means, "mixture" (the objective) or "wta" (winner takes all: each agent's closest
     mode is regressed onto its future, :func:`mode_sq_error`, and the objective sees the means detached,
     so it trains the sigmas; the anchor term is then mode 0's squared error on every agent); aux_weight:
     weight of the situation heads' losses (:func:`situation_loss`; needs config.aux_heads and samples
-    with ground truth, else 0).
+    with ground truth, else 0); nll_weight: weight of the trajectory objective (with ``means="wta"`` it
+    trains the sigmas only, and its gradients of 1e3-1e5 otherwise swamp the shared layers: 0.01 there).
     """
 
     objective: str = "trajectory"
@@ -90,6 +92,7 @@ class LossConfig:
     anchor_weight: float = 0.0
     means: str = "mixture"
     aux_weight: float = 0.0
+    nll_weight: float = 1.0
     version: int = LOSS_CONFIG_VERSION
 
     def __post_init__(self) -> None:
@@ -97,7 +100,7 @@ class LossConfig:
             raise ConfigError(f"LossConfig version {self.version} is newer than {LOSS_CONFIG_VERSION}; upgrade plop-deploy")
         if self.objective not in OBJECTIVES:
             raise ConfigError(f"unknown loss objective {self.objective!r}; choose one of {sorted(OBJECTIVES)}")
-        for name in ("mode_weight", "top_weight", "mode_temperature", "anchor_weight", "aux_weight"):
+        for name in ("mode_weight", "top_weight", "mode_temperature", "anchor_weight", "aux_weight", "nll_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -338,9 +341,10 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
     neighbour's current position, nbr_future_mask (B, N, T), nbr_mask (B, N), seg (B, H, W),
     has_seg (B,).
 
-    Returns scalars ``total = ego_nll + nbr_nll [+ ego_wta + nbr_wta] + mode_weight * (ego_mode + nbr_mode)
-    + anchor_weight * (ego_anchor + nbr_anchor) + top_weight * (ego_top + nbr_top) + config.seg_weight
-    * seg_ce`` and each part (the wta parts with ``means="wta"``).
+    Returns scalars ``total = nll_weight * (ego_nll + nbr_nll) [+ ego_wta + nbr_wta]
+    + mode_weight * (ego_mode + nbr_mode) + anchor_weight * (ego_anchor + nbr_anchor)
+    + top_weight * (ego_top + nbr_top) + config.seg_weight * seg_ce [+ aux_weight * (aux_light + aux_lead)]``
+    and each part (the wta parts with ``means="wta"``, the aux parts with situation heads).
     """
     lc = LossConfig() if loss_config is None else loss_config
     nll = OBJECTIVES[lc.objective]
@@ -363,7 +367,7 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
     nbr_valid = has_future(nbr_mask).to(dtype)  # (B, N)
 
     parts = {"ego_nll": _masked_mean(ego, ego_valid), "nbr_nll": _masked_mean(nbr, nbr_valid)}
-    total = parts["ego_nll"] + parts["nbr_nll"]
+    total = lc.nll_weight * (parts["ego_nll"] + parts["nbr_nll"])
     if wta:
         parts["ego_wta"] = _masked_mean(wta_error(outputs["ego_coef"], batch["ego_future"], ego_mask, dt=config.dt,
                                                   alpha_y=config.alpha_y), ego_valid)
@@ -382,12 +386,14 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
     if lc.anchor_weight > 0:
         anchor = {"ego": (outputs["ego_coef"], outputs["ego_sigma"], batch["ego_future"], ego_mask, ego_valid),
                   "nbr": (outputs["nbr_coef"], outputs["nbr_sigma"], batch["nbr_future"], nbr_mask, nbr_valid)}
+        # The anchor is the first mode that learns: mode 1 where mode 0 is the prior itself (config.prior_mode).
+        a = slice(1, 2) if config.prior_mode and config.num_modes > 1 else slice(0, 1)
         for who, (coef, sigma, future, mask, valid) in anchor.items():
-            if wta:  # mode 0 regressed onto every future: the conditional mean
-                term = mode_sq_error(coef[..., :1, :, :], future, mask, dt=config.dt, alpha_y=config.alpha_y)[..., 0]
+            if wta:  # regressed onto every future: the conditional mean
+                term = mode_sq_error(coef[..., a, :, :], future, mask, dt=config.dt, alpha_y=config.alpha_y)[..., 0]
             else:
-                term = -_mode_log_likelihood(coef[..., :1, :, :], sigma[..., :1, :, :], future, mask, dt=config.dt,
-                                             alpha_y=config.alpha_y)[..., 0]  # (...) mode 0
+                term = -_mode_log_likelihood(coef[..., a, :, :], sigma[..., a, :, :], future, mask, dt=config.dt,
+                                             alpha_y=config.alpha_y)[..., 0]  # (...)
             parts[f"{who}_anchor"] = _masked_mean(term, valid)
         total = total + lc.anchor_weight * (parts["ego_anchor"] + parts["nbr_anchor"])
     if lc.top_weight > 0:

@@ -6,7 +6,9 @@
 For each agent kind (ego, neighbours), one row per report plus the constant-velocity and
 constant-acceleration baselines of the first report: minADE / minFDE / MR at K = 1 (the top mode), 5, 10 and all modes, confADE /
 confFDE, weightFDE, how often the top mode is the best one and the ECE of pi. Ratios to the CV ADE
-are given for minADE_K and confADE. Reports with a different K list their own top-k columns.
+are given for minADE_K and confADE. Reports with a different K list their own top-k columns. Then,
+per situation stratum, each report's top mode and minADE_K beside CV and CA with the ratio to CA, and
+each report's input ablations (plop-eval --ablate) per stratum.
 """
 
 from __future__ import annotations
@@ -55,6 +57,61 @@ def table(reports: list[tuple[str, dict]], who: str) -> str:
     return "\n".join(lines)
 
 
+STRATA_ORDER = ("light", "lead_braking", "starting", "stopped", "turning", "free", "ca_miss", "ca_right")
+
+
+def strata_table(reports: list[tuple[str, dict]], who: str) -> str:
+    """Per situation stratum (plop_deploy.data.situations): the agents, CV and CA ADE, and each report's top
+    mode (confADE) and minADE_K with their ratio to CA; empty where no report has strata."""
+    strata = [s for s in STRATA_ORDER if any(s in r["metrics"][who].get("by_stratum", {}) for _, r in reports)]
+    if not strata:
+        return ""
+    first = reports[0][1]["metrics"][who]["by_stratum"]
+    k = max(_ks(reports[0][1]["metrics"][who]["model"]))
+    head = ["stratum", "agents", "CV ADE", "CA ADE"] + [f"{n}: confADE (x CA)" for n, _ in reports] + [
+        f"{n}: minADE_{k} (x CA)" for n, _ in reports]
+    rows = []
+    for stratum in strata:
+        base = first.get(stratum)
+        if base is None:
+            continue
+        ca = base["ca"]["minADE_1"]
+        cells = [stratum, str(int(base["model"]["count"])), _fmt(base["cv"]["minADE_1"]), _fmt(ca)]
+        for key in ("confADE", f"minADE_{k}"):
+            for _, r in reports:
+                m = r["metrics"][who].get("by_stratum", {}).get(stratum, {}).get("model", {})
+                v = m.get(key)
+                cells.append("-" if v is None else f"{_fmt(v)} ({_fmt(v / ca, 2) if ca else '-'})")
+        rows.append(cells)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
+
+
+def ablation_table(name: str, report: dict) -> str:
+    """The input ablations of one report (plop-eval --ablate): the change of the ego's and the neighbours'
+    top-mode ADE and minADE_K per stratum, percent (+ = worse without that input)."""
+    changes = report.get("ablations", {}).get("changes")
+    if not changes:
+        return ""
+    parts = []
+    for who, label in (("ego", "ego"), ("nbr", "neighbours")):
+        strata = [s for s in ("all",) + STRATA_ORDER if any(s in changes[a].get(who, {}) for a in changes)]
+        metrics = [m for m in next(iter(next(iter(changes.values()))[who].values())) if m != "count"]
+        head = ["stratum"] + [f"without {a}: {m}" for a in changes for m in metrics]
+        rows = []
+        for stratum in strata:
+            cells = [stratum]
+            for a in changes:
+                values = changes[a].get(who, {}).get(stratum, {})
+                cells += [("-" if values.get(m) is None or values[m] != values[m] else f"{100 * values[m]:+.1f} %")
+                          for m in metrics]
+            rows.append(cells)
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        parts.append(f"{name}, {label}: change without each input\n\n" + "\n".join(
+            lines + ["| " + " | ".join(r) + " |" for r in rows]))
+    return "\n\n".join(parts)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("reports", nargs="+", metavar="NAME=REPORT.json")
@@ -67,6 +124,14 @@ def main() -> int:
             p.error(f"expected NAME=REPORT.json, got {item!r}")
         reports.append((name, json.loads(Path(path).read_text())))
     text = "\n\n".join(f"**{label}**\n\n{table(reports, who)}" for who, label in (("ego", "ego"), ("nbr", "neighbours")))
+    for who, label in (("ego", "ego"), ("nbr", "neighbours")):
+        strata = strata_table(reports, who)
+        if strata:
+            text += f"\n\n**{label} by situation** (ca_miss: CA FDE > 2 m)\n\n{strata}"
+    for name, r in reports:
+        ablations = ablation_table(name, r)
+        if ablations:
+            text += "\n\n" + ablations
     if args.out:
         Path(args.out).write_text(text + "\n")
     print(text)

@@ -306,6 +306,10 @@ def test_winner_takes_all_regresses_the_closest_mean_and_the_nll_trains_the_sigm
     # The anchor under wta is mode 0's squared error on every agent, whatever mode is closest.
     anchored = plop_loss(out, batch, CFG, LossConfig(mode_weight=0.0, pi_from="mixture", means="wta", anchor_weight=1.0))
     assert anchored["ego_anchor"].item() == pytest.approx(0.625)
+    # With config.prior_mode mode 0 is the prior (it cannot learn): the anchor is mode 1.
+    pm = plop_loss(out, batch, CFG.replace(prior_mode=True),
+                   LossConfig(mode_weight=0.0, pi_from="mixture", means="wta", anchor_weight=1.0))
+    assert pm["ego_anchor"].item() == pytest.approx((1.0 + 4.0) / 2)
     with pytest.raises(ConfigError, match="means must be one of"):
         LossConfig(means="median")
 
