@@ -63,11 +63,12 @@ def _train_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode-temperature", type=float, default=LossConfig.mode_temperature, metavar="M",
                    help="metres: 0 trains pi on the min-ADE mode, > 0 on softmax(-ADE / M) over the modes")
     p.add_argument("--anchor-weight", type=float, default=LossConfig.anchor_weight,
-                   help="weight of mode 0's own trajectory NLL on every agent (a point-estimate mode; 0 disables)")
+                   help="weight of mode 0's own trajectory NLL on every agent (a point-estimate mode; mode 1 where the "
+                        "config's prior_mode makes mode 0 the prior; 0 disables)")
     p.add_argument("--means", default=LossConfig.means, choices=MEAN_SOURCES,
                    help="what trains the mode means: 'mixture' (the trajectory objective) or 'wta' (winner takes "
                         "all: each agent's closest mode regressed onto its future; the objective then trains the "
-                        "sigmas, and --anchor-weight regresses mode 0 onto every future)")
+                        "sigmas, and --anchor-weight regresses the anchor mode onto every future)")
     p.add_argument("--nll-weight", type=float, default=LossConfig.nll_weight,
                    help="weight of the trajectory objective (default 1; with --means wta it trains the sigmas "
                         "only, and 0.01 keeps its large gradients from swamping the shared layers)")

@@ -33,7 +33,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import ConfigMismatchError, DataError, PlopError
+from plop_runtime.errors import ConfigError, ConfigMismatchError, DataError, PlopError
 from plop_runtime.tools.sysinfo import read_cpuinfo
 
 from .activity import ActivityMeter, branch_codes, code_spreads, encoder_grad_norms
@@ -51,6 +51,8 @@ from .model import PLOP
 # The rate is the peak of a cosine schedule (LR_WARMUP of the steps linear warm-up, then cosine
 # decay to 0 at the last step): at a constant 3e-3 the small preset reached its best validation
 # scores within two epochs and then oscillated (neighbour minADE 0.47 -> 1.06 -> 0.71 m).
+# What the situation heads' losses read from each sample (plop_deploy.loss.situation_loss).
+SITUATION_FIELDS = ("light_state", "light_gap", "lead")
 DEFAULT_LR = {"paper": 1e-5, "small": 2e-3, "edge": 2e-3, "tiny": 3e-3}  # edge: as scripts/edge.sh measured
 LR_WARMUP = 0.05
 FALLBACK_LR = 1e-3
@@ -324,6 +326,15 @@ def train_on_datasets(train_set: Dataset, val_set: Dataset | None, config: PLOPC
     out = Path(out)
     lr = default_lr(config) if lr is None else float(lr)
     loss_config = LossConfig() if loss_config is None else loss_config
+    if loss_config.aux_weight > 0:  # never a silent run without the supervision asked for
+        if not config.aux_heads:
+            raise ConfigError(f"aux_weight {loss_config.aux_weight} needs a config with aux_heads (the "
+                              f"{config.name!r} config has none); set aux_heads or pass aux_weight 0")
+        missing = [f for f in SITUATION_FIELDS if f not in train_set[0]]
+        if missing:
+            raise DataError(f"aux_weight {loss_config.aux_weight} needs the situation ground truth in the samples, "
+                            f"and these lack {', '.join(missing)} (built before it existed): rebuild them with "
+                            "plop-data build, or pass aux_weight 0")
     d = _Dist()
     try:
         return _run(d, train_set, val_set, config, epochs=epochs, batch_size=batch_size, lr=lr, out=out,

@@ -270,10 +270,13 @@ PRESETS: dict[str, PLOPConfig] = {
     # last shrink step under 2x (issue 12): 0.2 ms a tick where OpenCV's general area path takes 1.1
     # (640 x 360 -> 400 x 224); nuScenes' 1600 x 900 takes the same whole-number area step either way.
     "paper": PLOPConfig(name="paper", accel_prior_steps=2, image_resize="linear"),
-    # CPU-trainable in about ten minutes on two cores: same graph, narrow and a small image.
+    # CPU-trainable in about ten minutes on two cores: same graph, narrow and a small image; the prior
+    # as mode 0 and the training-only situation heads (issue 24: the main job's recipe, README "Accuracy").
     "small": PLOPConfig(
         name="small",
         accel_prior_steps=2,
+        prior_mode=True,
+        aux_heads=True,
         image_height=96,
         image_width=176,
         image_widths=(16, 32, 48, 64, 64),

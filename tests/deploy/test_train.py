@@ -19,9 +19,10 @@ from plop_deploy.model import PLOP
 from plop_deploy.train import (DEFAULT_LR, default_lr, last_path, scheduled_lr, train, train_on_datasets,
                                train_step)
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import ConfigMismatchError, DataError, PlopError
+from plop_runtime.errors import ConfigError, ConfigMismatchError, DataError, PlopError
 
 TINY = PLOPConfig.preset("tiny")
+TINY_AUX = TINY.replace(aux_heads=True)
 
 
 class SyntheticSet(Dataset):
@@ -141,6 +142,34 @@ def test_train_writes_best_and_last_with_metrics(tmp_path: Path) -> None:
     assert meta["metrics"]["refit_weights"]["split"] == "val"
     fitted = [f for f in result["refit"] if f["agents"]]
     assert fitted and all(f["ce_after"] <= f["ce_before"] + 1e-6 for f in fitted)
+
+
+class SituationSet(SyntheticSet):
+    """SyntheticSet with the simulator's situation truth: a red light 20 m ahead on odd samples, a leader
+    15 m ahead on even ones."""
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        sample = super().__getitem__(i)
+        lead = [15.0, 4.0, -1.0] if i % 2 == 0 else [float("nan")] * 3
+        return sample | {"light_state": torch.tensor(2 if i % 2 else 0), "light_gap": torch.tensor(20.0 if i % 2 else float("nan")),
+                         "lead": torch.tensor(lead)}
+
+
+def test_situation_heads_train_only_with_what_they_need(tmp_path: Path) -> None:
+    aux = LossConfig(aux_weight=1.0)
+    # A config without the heads, or samples built before the situation fields: a clear error, not a silent
+    # run without the supervision asked for.
+    with pytest.raises(ConfigError, match="needs a config with aux_heads"):
+        _run(tmp_path / "a", epochs=1, loss_config=aux)
+    with pytest.raises(DataError, match="lack light_state, light_gap, lead.*plop-data build"):
+        train_on_datasets(SyntheticSet(4, config=TINY_AUX), SyntheticSet(2, config=TINY_AUX, seed=9), TINY_AUX,
+                          epochs=1, batch_size=2, out=tmp_path / "b" / "m.pt", progress=False, loss_config=aux)
+    result = train_on_datasets(SituationSet(4, config=TINY_AUX), SituationSet(2, config=TINY_AUX, seed=9), TINY_AUX,
+                               epochs=1, batch_size=2, out=tmp_path / "c" / "m.pt", progress=False, loss_config=aux)
+    parts = result["history"][-1]["train"]
+    assert parts["aux_light"] > 0 and parts["aux_lead"] > 0
+    model, _ = load_checkpoint(result["best"])
+    assert not model.emit_aux  # a loaded model returns exactly the exported outputs
 
 
 def test_resume_refuses_another_loss(tmp_path: Path) -> None:
