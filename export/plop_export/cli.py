@@ -48,8 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-accuracy-loss", type=float, default=2.0, metavar="PCT",
                    help="largest relative minADE / confADE loss allowed, percent (default 2)")
     p.add_argument("--min-top-mode-agreement", type=float, default=97.0, metavar="PCT",
-                   help="share of agents whose highest-pi mode must be the same in the exported graph, percent "
-                        "(default 97)")
+                   help="share of agents whose followed trajectory the exported graph must keep, percent (default "
+                        "97): the same highest-pi mode, or another the float model weighted within 0.01 of it "
+                        "(a tie), or one whose mean stays within 0.25 m ADE")
     p.add_argument("--eval-data", metavar="DATA", help="dataset for the accuracy gate (val split, else test; the "
                                                        "test split is then only reported); "
                                                        "default: the --calib dataset")

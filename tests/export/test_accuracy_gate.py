@@ -36,6 +36,36 @@ def test_top_mode_agreement_counts_scored_agents_only() -> None:
     assert list(top_mode_agreement(ego_only, ego_only, truths)) == ["ego_top_mode_agreement"]
 
 
+def _coef_out(pis: list[float], shift: list[float], k: int = 3, degree: int = 4) -> dict[str, np.ndarray]:
+    """One ego agent: weights ``pis``, mode m a straight line moving ``shift[m]`` metres along x by the horizon."""
+    coef = np.zeros((1, k, 2, degree))
+    coef[0, :, 0, -1] = np.asarray(shift) / 4.0  # x = shift * t / 4 s: the last coefficient is the linear one
+    return {"ego_pi": np.asarray([pis]), "ego_coef": coef}
+
+
+def test_agreement_keeps_ties_and_same_paths_and_counts_real_changes() -> None:
+    from plop_export.verify import FOLLOWED_TOLERANCE_M, PI_TIE, _agreement
+    from plop_runtime.config import PLOPConfig
+
+    cfg = PLOPConfig.preset("tiny")
+    truths = [_truth([])] * 3
+    paths = [0.0, 0.1, 5.0]  # modes 0 and 1 mean the same path within 0.25 m; mode 2 another one
+    ref = [_coef_out([0.5, 0.3, 0.2], paths),  # decided for mode 0 ...
+           _coef_out([0.40, 0.395, 0.205], [0.0, 3.0, 5.0]),  # tied between 0 and 1 (other paths)
+           _coef_out([0.6, 0.1, 0.3], paths)]  # decided for 0 over 2
+    cand = [_coef_out([0.3, 0.5, 0.2], paths),  # ... the graph picks mode 1: the same path, kept
+            _coef_out([0.39, 0.40, 0.21], [0.0, 3.0, 5.0]),  # the tie turned: kept
+            _coef_out([0.3, 0.1, 0.6], paths)]  # decided, and 5 m away: a real change
+    got = _agreement(ref, cand, truths, cfg, FOLLOWED_TOLERANCE_M)
+    assert got["agreement"]["ego_top_mode_agreement"] == pytest.approx(2 / 3)
+    assert got["detail"]["ego_top_index_agreement"] == 0.0
+    assert got["detail"]["ego_changed_pi_margin_max"] == pytest.approx(0.3) and PI_TIE < 0.3
+    assert got["detail"]["ego_changed_followed_ade_max_m"] > 2.0
+    # Without coefficients (or a config) only the index and the tie count.
+    bare = [{"ego_pi": o["ego_pi"]} for o in ref], [{"ego_pi": o["ego_pi"]} for o in cand]
+    assert top_mode_agreement(*bare, truths)["ego_top_mode_agreement"] == pytest.approx(1 / 3)
+
+
 def _report(onnx: dict[str, float], agreement: dict[str, float]) -> AccuracyReport:
     torch_m = {"ego_minADE": 1.0, "nbr_minADE": 1.0, "ego_confADE": 2.0, "nbr_confADE": 2.0}
     return AccuracyReport(split="val", samples=10, torch=torch_m, onnx={**torch_m, **onnx}, max_accuracy_loss=0.02,
@@ -53,8 +83,8 @@ def test_gate_names_every_failing_figure() -> None:
     report = _report({"ego_confADE": 2.1}, {"ego_top_mode_agreement": 0.95, "nbr_top_mode_agreement": 0.99})
     assert len(report.failures()) == 2 and not report.to_dict()["passed"]
     with pytest.raises(AccuracyGateError, match=r"val split.*ego_confADE rises from 2\.0000 m.*5\.00 % loss.*"
-                                                r"ego_top_mode_agreement is 95\.0 % \(the top mode changed on 5\.0 % "
-                                                r"of agents\), below the required 97 %.*try"):
+                                                r"ego_top_mode_agreement is 95\.0 % \(the followed trajectory changed on "
+                                                r"5\.0 % of agents.*\), below the required 97 %.*try"):
         report.gate(precision="int8", recipe="static-qdq", calib_method="minmax")
 
 
