@@ -302,6 +302,9 @@ PRESETS: dict[str, PLOPConfig] = {
         image_widths=(32, 32, 64, 128, 256),
         image_depths=(1, 1, 1, 1, 1),
         seg_widths=(64, 32, 16, 8, 8),
+        # As the paper preset, whose camera size it keeps: OpenCV's area path for 640 x 360 -> 400 x 224 cost
+        # the edge tick about 2 ms more than linear on Zen 4 (issue 23 item 4; README, edge models).
+        image_resize="linear",
     ),
     # For tests: the same graph, as narrow as it goes.
     "tiny": PLOPConfig(

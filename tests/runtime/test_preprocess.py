@@ -54,9 +54,11 @@ def test_camera_sized_frame_is_close_to_plain_area_resize():
 
 def test_resize_setting_area_is_the_default_and_linear_is_bilinear_below_2x():
     # The dataclass default reads every config saved before the setting as "area"; the paper preset
-    # (new VGG16 models) resizes bilinearly, the presets with published checkpoints keep "area".
+    # (new VGG16 models) and the edge preset (issue 23: 2 ms of its tick) resize bilinearly; small and tiny
+    # keep "area". A saved checkpoint or bundle keeps the setting it was trained with.
     assert PLOPConfig().image_resize == "area" and PLOPConfig.preset("paper").image_resize == "linear"
-    assert {PLOPConfig.preset(n).image_resize for n in ("small", "edge", "tiny")} == {"area"}
+    assert {PLOPConfig.preset(n).image_resize for n in ("small", "tiny")} == {"area"}
+    assert PLOPConfig.preset("edge").image_resize == "linear" == PLOPConfig.preset("paper").image_resize
     old = PLOPConfig.preset("tiny").to_dict()
     del old["image_resize"]  # configs saved before the setting existed (checkpoints, bundles, samples)
     assert PLOPConfig.from_dict(old).image_resize == "area"
