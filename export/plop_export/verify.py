@@ -427,20 +427,6 @@ def trajectory_metrics(outputs: list[dict[str, np.ndarray]], truths: list[dict[s
     return metrics
 
 
-def _followed_means(out: dict[str, np.ndarray], who: str, config: PLOPConfig) -> np.ndarray | None:
-    """Each agent's followed trajectory (the highest-pi mode's mean, (A, T, 2)) of one batch-1 output; None
-    without coefficients."""
-    coef = out.get(f"{who}_coef")
-    if coef is None:
-        return None
-    pi = np.asarray(out[f"{who}_pi"][0], dtype=np.float64)  # (K,) or (N, K)
-    coef = np.asarray(coef[0], dtype=np.float64)  # (K, 2, D) or (N, K, 2, D)
-    if pi.ndim == 1:
-        pi, coef = pi[None], coef[None]
-    top = np.argmax(pi, axis=-1)  # (A,)
-    return means_from_coef(coef[np.arange(len(top)), top], config.horizon, config.dt)  # (A, T, 2)
-
-
 def top_mode_agreement(reference: list[dict[str, np.ndarray]], candidate: list[dict[str, np.ndarray]],
                        truths: list[dict[str, np.ndarray]], config: PLOPConfig | None = None,
                        tolerance_m: float = FOLLOWED_TOLERANCE_M) -> dict[str, float]:
@@ -468,30 +454,32 @@ def _agreement(reference, candidate, truths, config, tolerance_m) -> dict[str, d
         for who in ("ego", "nbr"):
             if f"{who}_pi" not in ref or f"{who}_pi" not in cand:
                 continue
-            r_pi = np.asarray(ref[f"{who}_pi"][0], dtype=np.float64).reshape(-1, np.shape(ref[f"{who}_pi"])[-1])
+            k = np.shape(ref[f"{who}_pi"])[-1]
+            r_pi = np.asarray(ref[f"{who}_pi"][0], dtype=np.float64).reshape(-1, k)  # (A, K): A = 1 ego, N neighbours
             r_top = np.argmax(r_pi, axis=-1)
-            c_top = np.argmax(np.asarray(cand[f"{who}_pi"][0]), axis=-1).reshape(-1)
+            c_top = np.argmax(np.asarray(cand[f"{who}_pi"][0]).reshape(-1, k), axis=-1)
             if who == "ego":
                 rows = np.array([0])
             else:
                 present = (np.asarray(truth["nbr_mask"]) > 0.5) & (np.asarray(truth["nbr_future_mask"]) > 0.5).any(-1)
                 rows = np.flatnonzero(present[:min(len(r_top), len(present))])
-            if not len(rows):
-                continue
-            r_mean = _followed_means(ref, who, config) if config is not None else None
-            c_mean = _followed_means(cand, who, config) if config is not None else None
+            paths = config is not None and f"{who}_coef" in ref and f"{who}_coef" in cand
+            if paths:  # (A, K, 2, D) views; a mean is decoded only where the top index changed
+                r_coef = np.asarray(ref[f"{who}_coef"][0]).reshape(-1, k, *np.shape(ref[f"{who}_coef"])[-2:])
+                c_coef = np.asarray(cand[f"{who}_coef"][0]).reshape(r_coef.shape)
             for j in rows:
-                hit = bool(r_top[j] == c_top[j])
-                index[who].append(hit)
-                tied = False
-                if not hit:  # how decided the reference was between the two modes
-                    margin[who].append(float(r_pi[j, r_top[j]] - r_pi[j, c_top[j]]))
-                    tied = margin[who][-1] <= PI_TIE
-                if not hit and r_mean is not None and c_mean is not None:
-                    d = float(np.linalg.norm(r_mean[j] - c_mean[j], axis=-1).mean())
-                    moved[who].append(d)
-                    hit = d <= tolerance_m
-                same[who].append(hit or tied)
+                index[who].append(bool(r_top[j] == c_top[j]))
+                if index[who][-1]:
+                    same[who].append(True)
+                    continue
+                margin[who].append(float(r_pi[j, r_top[j]] - r_pi[j, c_top[j]]))  # how decided the reference was
+                kept = margin[who][-1] <= PI_TIE
+                if paths:  # each graph's followed mean (its own top mode, its own coefficients)
+                    r_mean, c_mean = (means_from_coef(c[j, t[j]].astype(np.float64), config.horizon, config.dt)
+                                      for c, t in ((r_coef, r_top), (c_coef, c_top)))  # (T, 2) each
+                    moved[who].append(float(np.linalg.norm(r_mean - c_mean, axis=-1).mean()))
+                    kept = kept or moved[who][-1] <= tolerance_m
+                same[who].append(kept)
     detail: dict[str, float] = {}
     for who in ("ego", "nbr"):
         if index[who]:
