@@ -253,6 +253,10 @@ LIGHT_GAP_RANGE = 80.0  # m: a light beyond is "none" for the situation head (th
 LEAD_RANGE = 60.0  # m: a leader beyond is absent for the situation head (the BEV reaches 60.5 m ahead)
 
 
+# What :func:`situation_loss` reads from each sample: the light ahead and the leader, from the simulator's truth.
+SITUATION_FIELDS = ("light_state", "light_gap", "lead")
+
+
 def situation_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The situation heads' losses (plop_deploy.model.SituationHeads) against the samples' ground truth:
     ``aux_light`` the cross-entropy of the light-ahead class plus the squared error of its distance
@@ -406,7 +410,7 @@ def plop_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], 
         total = total + lc.top_weight * (parts["ego_top"] + parts["nbr_top"])
     parts["seg_ce"] = segmentation_ce(outputs["seg_logits"], batch["seg"], batch["has_seg"])
     total = total + config.seg_weight * parts["seg_ce"]
-    if lc.aux_weight > 0 and "aux_light" in outputs and "light_state" in batch and "lead" in batch:
+    if lc.aux_weight > 0 and "aux_light" in outputs and all(f in batch for f in SITUATION_FIELDS):
         aux = situation_loss(outputs, batch)
         parts.update(aux)
         total = total + lc.aux_weight * (aux["aux_light"] + aux["aux_lead"])

@@ -41,7 +41,7 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .data.augment import AUGMENTATIONS, Mirrored
 from .data.dataset import collate, model_inputs
 from .evaluate import open_split, score_dataset
-from .loss import LossConfig, plop_loss
+from .loss import SITUATION_FIELDS, LossConfig, plop_loss
 from .model import PLOP
 
 # The paper trains the full network with lr 1e-5. The narrow presets, trained for minutes on a CPU,
@@ -51,8 +51,6 @@ from .model import PLOP
 # The rate is the peak of a cosine schedule (LR_WARMUP of the steps linear warm-up, then cosine
 # decay to 0 at the last step): at a constant 3e-3 the small preset reached its best validation
 # scores within two epochs and then oscillated (neighbour minADE 0.47 -> 1.06 -> 0.71 m).
-# What the situation heads' losses read from each sample (plop_deploy.loss.situation_loss).
-SITUATION_FIELDS = ("light_state", "light_gap", "lead")
 DEFAULT_LR = {"paper": 1e-5, "small": 2e-3, "edge": 2e-3, "tiny": 3e-3}  # edge: as scripts/edge.sh measured
 LR_WARMUP = 0.05
 FALLBACK_LR = 1e-3
