@@ -27,6 +27,11 @@ def _fmt(v: float | None, digits: int = 3) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
 
 
+def _markdown(head: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
+
+
 def table(reports: list[tuple[str, dict]], who: str) -> str:
     ks = sorted({k for _, r in reports for k in _ks(r["metrics"][who]["model"])})
     head = ["", *(f"minADE_{k}" for k in ks), *(f"minFDE_{k}" for k in ks), *(f"MR_{k}" for k in ks),
@@ -52,18 +57,24 @@ def table(reports: list[tuple[str, dict]], who: str) -> str:
                      *(_fmt(get(f"MR_{k}")) for k in ks), _fmt(m["confADE"]), _fmt(m["confADE"] / cv_ade, 2),
                      _fmt(m["confFDE"]), _fmt(m["weightFDE"]), _fmt(cal.get("top1_is_best"), 2),
                      _fmt(cal.get("ece_top"), 3), str(int(m["count"]))])
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
+    return _markdown(head, rows)
 
 
-STRATA_ORDER = ("light", "lead_braking", "starting", "stopped", "turning", "free", "ca_miss", "ca_right")
+def _in_order(groups) -> list[str]:
+    """The keys of the mappings in ``groups`` in the evaluator's stratum order ("all", the situation strata,
+    then ca_miss / ca_right; report JSON sorts its keys), any other key after them."""
+    from plop_deploy.data.situations import STRATA
+    from plop_deploy.metrics import CA_STRATA
+
+    order = ("all", *STRATA, *CA_STRATA)
+    present = dict.fromkeys(key for group in groups for key in group)
+    return [k for k in order if k in present] + [k for k in present if k not in order]
 
 
 def strata_table(reports: list[tuple[str, dict]], who: str) -> str:
     """Per situation stratum (plop_deploy.data.situations): the agents, CV and CA ADE, and each report's top
     mode (confADE) and minADE_K with their ratio to CA; empty where no report has strata."""
-    strata = [s for s in STRATA_ORDER if any(s in r["metrics"][who].get("by_stratum", {}) for _, r in reports)]
+    strata = _in_order(r["metrics"][who].get("by_stratum", {}) for _, r in reports)
     if not strata:
         return ""
     first = reports[0][1]["metrics"][who]["by_stratum"]
@@ -83,8 +94,7 @@ def strata_table(reports: list[tuple[str, dict]], who: str) -> str:
                 v = m.get(key)
                 cells.append("-" if v is None else f"{_fmt(v)} ({_fmt(v / ca, 2) if ca else '-'})")
         rows.append(cells)
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
+    return _markdown(head, rows)
 
 
 def ablation_table(name: str, report: dict) -> str:
@@ -95,7 +105,7 @@ def ablation_table(name: str, report: dict) -> str:
         return ""
     parts = []
     for who, label in (("ego", "ego"), ("nbr", "neighbours")):
-        strata = [s for s in ("all",) + STRATA_ORDER if any(s in changes[a].get(who, {}) for a in changes)]
+        strata = _in_order(changes[a].get(who, {}) for a in changes)
         metrics = [m for m in next(iter(next(iter(changes.values()))[who].values())) if m != "count"]
         head = ["stratum"] + [f"without {a}: {m}" for a in changes for m in metrics]
         rows = []
@@ -106,9 +116,7 @@ def ablation_table(name: str, report: dict) -> str:
                 cells += [("-" if values.get(m) is None or values[m] != values[m] else f"{100 * values[m]:+.1f} %")
                           for m in metrics]
             rows.append(cells)
-        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        parts.append(f"{name}, {label}: change without each input\n\n" + "\n".join(
-            lines + ["| " + " | ".join(r) + " |" for r in rows]))
+        parts.append(f"{name}, {label}: change without each input\n\n" + _markdown(head, rows))
     return "\n\n".join(parts)
 
 
