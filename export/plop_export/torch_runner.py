@@ -20,6 +20,14 @@ same class for Polygraphy's Comparator (``verify.polygraphy_runner``). It runs a
 Build one from a bundle and its source checkpoint with :meth:`TorchRunner.from_checkpoint` (the
 checkpoint is pruned to the bundle's outputs with the exporter's own pruner, so the reference
 computes exactly what the bundle computes), or from a ``PrunedModel`` directly.
+
+A mode this machine cannot run fails at :meth:`TorchRunner.activate` (build, compile, warm-up or the
+probe inference) with an :class:`~plop_runtime.errors.EngineError` naming the mode and torch's own
+message, never with torch's exception. Under BF16 autocast torch runs the LSTM as a oneDNN BF16 RNN
+primitive, which oneDNN does not have on a CPU without AVX-512 BF16 (an AVX2-only AMD Zen 3, eager
+as well as compiled): there ``compile-bf16`` fails at its first warm-up call with "could not create
+a primitive descriptor for the LSTM forward propagation primitive". ``plop-bench`` records such a
+peer as skipped, with that reason.
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ from plop_runtime import spec
 from plop_runtime.bundle import Bundle, GraphIO, IOSpec
 from plop_runtime.config import PLOPConfig
 from plop_runtime.engines.base import Runner
-from plop_runtime.errors import EngineError, EngineUnavailableError
+from plop_runtime.errors import EngineError, EngineUnavailableError, PlopError
 
 from .prune import PrunedModel, prune
 
@@ -132,6 +140,23 @@ class TorchRunner(Runner):
 
     # -- lifecycle -------------------------------------------------------------------------------
     def activate_impl(self) -> None:
+        try:
+            self._build()
+        except PlopError:
+            raise
+        except Exception as exc:  # torch's own failure (oneDNN, Dynamo, Inductor): typed, with its message
+            raise _cannot_run(self.name, f"building and warming up {MODES[self.mode]}", exc) from exc
+
+    def probe_impl(self, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        # Runner.activate calls this directly (not through infer, which types engine failures itself).
+        try:
+            return self.infer_impl(feeds)
+        except PlopError:
+            raise
+        except Exception as exc:
+            raise _cannot_run(self.name, f"the load-time probe inference of {MODES[self.mode]}", exc) from exc
+
+    def _build(self) -> None:
         torch.set_num_threads(self.threads)
         module = self.pruned.module.eval()
         if self.mode == "eager":
@@ -242,10 +267,30 @@ class TorchRunner(Runner):
                 "torch": torch.__version__, **({"compile": self.compile_report} if self.compile_report else {})}
 
 
+def _cannot_run(name: str, stage: str, exc: BaseException) -> EngineError:
+    """The EngineError of a torch failure at ``stage``: the type and the first line of the message of its
+    root cause (Dynamo and Inductor wrap the kernel's error and append pages of traceback and advice)."""
+    root = exc
+    while root.__cause__ is not None:
+        root = root.__cause__
+    what = type(exc).__name__ if root is exc else f"{type(exc).__name__} from {type(root).__name__}"
+    first = (str(root).strip().splitlines() or [""])[0].rstrip(".")
+    return EngineError(f"{name}: {stage} failed on this machine: {what}: {first}; this torch build cannot run "
+                       f"this peer here: use another torch peer (or a CPU with the kernels it needs)")
+
+
 def torch_runner_for_bench(engine: str, bundle: Bundle, checkpoint: str, threads: int,
                            calib_feeds: Sequence[Mapping[str, np.ndarray]] | None = None) -> TorchRunner:
-    """What ``plop-bench --vs-torch`` builds for engine ``torch-eager`` / ``torch-compile-bf16`` / ``torch-pt2e-int8``."""
+    """What ``plop-bench --vs-torch`` builds for engine ``torch-eager`` / ``torch-compile-bf16`` / ``torch-pt2e-int8``.
+
+    Every failure is a PlopError: the checkpoint's own (CheckpointError), or an EngineError for torch's.
+    """
     if engine not in ENGINE_NAMES:
         raise EngineError(f"unknown torch engine {engine!r}; choose one of {list(ENGINE_NAMES)}")
-    return TorchRunner.from_checkpoint(bundle, checkpoint, mode=ENGINE_NAMES[engine], threads=threads,
-                                       calib_feeds=calib_feeds)
+    try:
+        return TorchRunner.from_checkpoint(bundle, checkpoint, mode=ENGINE_NAMES[engine], threads=threads,
+                                           calib_feeds=calib_feeds)
+    except PlopError:
+        raise
+    except Exception as exc:
+        raise _cannot_run(engine, f"building the peer from {checkpoint}", exc) from exc

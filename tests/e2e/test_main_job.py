@@ -109,8 +109,15 @@ def test_bench_report_has_every_field(job):
     assert {"model", "flags", "usable_cores"} <= set(report["machine"]["cpu"])
     engines = {(r["variant"], r["engine"]) for r in report["results"]}
     assert ("no-seg", "torch-eager") in engines and ("ego-only", "openvino") in engines
+    # A torch peer this CPU cannot run is skipped with its reason (torch-compile-bf16 on an AVX2-only CPU:
+    # oneDNN has no BF16 LSTM there); every other case is measured.
+    skipped = {r["engine"] for r in report["results"] if "skipped" in r}
+    assert skipped <= {"torch-compile-bf16"}, [r for r in report["results"] if "skipped" in r]
     for r in report["results"]:
         assert "error" not in r, r
+        if "skipped" in r:
+            assert r["skipped"] and f"skipped: {r['skipped']}" in md.read_text()
+            continue
         for key in ("startup_s", "first_inference_s", "peak_rss_mb", "model_bytes", "variant", "precision",
                     "image_size", "engine_settings"):
             assert key in r
@@ -120,5 +127,5 @@ def test_bench_report_has_every_field(job):
             assert key in e2e and e2e[key] >= 0
         assert eng["fps"] > 0 and eng["count"] >= 1
         if not r["engine"].startswith("torch"):
-            assert "x_torch_eager" in e2e and "x_torch_compile_bf16" in e2e
+            assert "x_torch_eager" in e2e and ("x_torch_compile_bf16" in e2e) == ("torch-compile-bf16" not in skipped)
     assert md.read_text().count("|") > 20 and png.stat().st_size > 1000

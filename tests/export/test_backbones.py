@@ -32,8 +32,14 @@ def test_output_pruning_drops_the_decoder_of_every_backbone(backbone, variant):
     assert pruned.report.flops_after < pruned.report.flops_before
     feeds = pruned.example_inputs(batch=2, neighbours=3)
     full = model(**model.example_inputs(batch=2, neighbours=3))
+    # The same arithmetic in another graph: oneDNN picks kernels, blocking and summation order per graph,
+    # so the two agree to float32 rounding, not bit for bit (an AVX2 Zen 3: 1 ulp, 1.2e-7, on 18 of 192
+    # elements). rtol 1e-5 is some 80 ulp; atol is the same fraction of the output's largest value, for the
+    # elements near zero that come out of sums of much larger terms. A pruning that changed the computation
+    # is far outside it: scaling one image, BEV or head weight tensor by 1 + 1e-3 already fails it.
     for name, value in pruned(feeds).items():
-        torch.testing.assert_close(value, full[name], rtol=0, atol=0)
+        ref = full[name].detach()
+        torch.testing.assert_close(value, ref, rtol=1e-5, atol=1e-5 * ref.abs().max().item())
 
 
 @pytest.mark.parametrize("backbone", LIGHT)

@@ -31,7 +31,10 @@ this CPU's peak MAC rate for the precision that ran (:func:`peak_macs`).
 autocast (dynamic neighbour axis, warmed until it stops recompiling, compile time reported apart)
 and PT2E INT8 (X86 Inductor quantizer, then torch.compile), run through the same Predictor
 (preprocessing and sampling included) so the ratio is like for like. That path imports torch and
-the toolchain lazily; nothing else here does.
+the toolchain lazily; nothing else here does. A peer this machine cannot run (its build, compile,
+warm-up or first inference fails with an ``EngineError``: oneDNN without a BF16 LSTM primitive on
+an AVX2-only CPU, torchao not installed) is recorded as ``{"skipped": reason}`` and shown so in the
+tables; the other peers and engines are measured as usual.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ import numpy as np
 
 from .. import tick_loops
 from ..bundle import MAX_MANIFEST_BYTES
-from ..errors import BundleFileError, BundleNotFoundError, ConfigError, PlopError
+from ..errors import BundleFileError, BundleNotFoundError, ConfigError, EngineError, PlopError
 from ..files import read_regular
 from .sysinfo import (cpu_clock_ghz, cpu_info, library_versions, load_average, measured_clock_ghz,
                       memory_total_gib)
@@ -226,8 +229,35 @@ def _feeds_for(bundle, frames, every: int = 5, limit: int = 40) -> list[dict[str
     return feeds
 
 
+def _start(case: dict[str, Any], frames, calib_feeds):
+    """(predictor, bundle, start-up s, first inference s) of one case; the predictor is closed if its
+    first inference fails."""
+    t0 = time.perf_counter()
+    predictor, bundle = _make_predictor(case["bundle"], case["engine"], case["threads"], case.get("checkpoint"),
+                                        calib_feeds)
+    startup_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        predictor.step(frames[0])
+    except BaseException:
+        predictor.close()
+        raise
+    return predictor, bundle, startup_s, time.perf_counter() - t0
+
+
+def _skipped(case: dict[str, Any], exc: EngineError) -> dict[str, Any]:
+    """The record of a torch peer this machine cannot run: what it is and why (one line)."""
+    return {"bundle": case["bundle"], "engine": case["engine"], "threads": case["threads"], "cores": case.get("cores"),
+            "variant": _variant(case["bundle"]), "precision": TORCH_PRECISIONS[case["engine"]],
+            "skipped": " ".join(f"{type(exc).__name__}: {exc}".split())}
+
+
 def measure_case(case: dict[str, Any]) -> dict[str, Any]:
-    """Measure one bundle on one engine in this process (called in a fresh spawned process)."""
+    """Measure one bundle on one engine in this process (called in a fresh spawned process).
+
+    A torch peer whose build, activation or first inference fails with an EngineError is returned as
+    :func:`_skipped` (this machine cannot run it); every other failure is raised.
+    """
     if case.get("cores") and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, set(case["cores"]))
     from ..bundle import load_bundle
@@ -238,12 +268,12 @@ def measure_case(case: dict[str, Any]) -> dict[str, Any]:
     calib = None
     if engine == "torch-pt2e-int8":
         calib = _feeds_for(load_bundle(case["bundle"]), frames, every=max(1, len(frames) // 8), limit=8)
-    t0 = time.perf_counter()
-    predictor, bundle = _make_predictor(case["bundle"], engine, case["threads"], case.get("checkpoint"), calib)
-    startup_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    predictor.step(frames[0])
-    first_s = time.perf_counter() - t0
+    try:
+        predictor, bundle, startup_s, first_s = _start(case, frames, calib)
+    except EngineError as exc:
+        if engine not in TORCH_ENGINES:
+            raise
+        return _skipped(case, exc)
     settings = predictor.runner.describe()
     choice = getattr(predictor.runner, "engine_choice", None)
     result: dict[str, Any] = {
@@ -384,17 +414,22 @@ def _run_isolated(case: dict[str, Any]) -> dict[str, Any]:
             return {"bundle": case["bundle"], "engine": case["engine"], "error": f"{type(exc).__name__}: {exc}"}
 
 
+def _variant(bundle: str | Path) -> str | None:
+    """The bundle's variant, from its plop.json (read as the loader reads it, without loading the model)."""
+    manifest = Path(bundle) / "plop.json"
+    if not manifest.is_file():
+        raise ConfigError(f"{bundle} is not a bundle folder (no plop.json); make one with plop-export")
+    return json.loads(read_regular(manifest, "plop.json", BundleFileError, BundleNotFoundError,
+                                   limit=MAX_MANIFEST_BYTES)).get("variant")
+
+
 def run_bench(settings: BenchSettings, progress: bool = True) -> dict[str, Any]:
     """Run every case and return the report (machine, versions, settings, results, ratios)."""
     cases = []
     torch_variants: set[str] = set()  # the torch references run once per variant, not once per bundle
     for bundle in settings.bundles:
-        manifest = Path(bundle) / "plop.json"
-        if not manifest.is_file():
-            raise ConfigError(f"{bundle} is not a bundle folder (no plop.json); make one with plop-export")
         engines = list(settings.engines)
-        variant = json.loads(read_regular(manifest, "plop.json", BundleFileError, BundleNotFoundError,
-                                          limit=MAX_MANIFEST_BYTES)).get("variant")
+        variant = _variant(bundle)
         if settings.vs_torch and variant not in torch_variants:
             torch_variants.add(variant)
             engines += list(settings.torch_engines)
@@ -470,6 +505,10 @@ def table_rows(report: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     for r in report["results"]:
         if "error" in r:
             rows.append([Path(r["bundle"]).name, r["engine"], "", "error: " + r["error"][:80]] + [""] * (len(head) - 4))
+            continue
+        if "skipped" in r:  # the reason in full, in the last column (notes), where its length widens no other
+            rows.append([_label(r), r["engine"], str(r["threads"]), "skipped"] + ["-"] * (len(head) - 5)
+                        + ["skipped: " + r["skipped"]])
             continue
         e2e, eng = r.get("end_to_end", {}), r.get("engine_only", {})
         f = lambda d, k, fmt="{:.1f}": fmt.format(d[k]) if d.get(k) is not None else "-"  # noqa: E731
@@ -576,7 +615,7 @@ def plot_fps(report: dict[str, Any], path: str | Path) -> Path:
         import matplotlib.pyplot as plt
     except ImportError:
         raise ConfigError("--plot needs matplotlib: pip install plop-runtime[plot]") from None
-    ok = [r for r in report["results"] if "error" not in r]
+    ok = [r for r in report["results"] if "error" not in r and "skipped" not in r]
     labels = [f"{_label(r)}\n{r['engine']}" for r in ok]
     e2e = [r.get("end_to_end", {}).get("fps", 0.0) for r in ok]
     eng = [r.get("engine_only", {}).get("fps", 0.0) for r in ok]
