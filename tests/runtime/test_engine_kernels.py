@@ -117,13 +117,16 @@ def test_isa_classes_from_cpu_flags(flags, isa):
 
 
 def test_isa_follows_the_onednn_cap(monkeypatch):
+    from plop_runtime import cpu
     from plop_runtime.tools import sysinfo
 
-    monkeypatch.setattr(sysinfo, "read_cpuinfo", lambda path="/proc/cpuinfo": (
+    monkeypatch.setattr(cpu, "read_cpuinfo", lambda path="/proc/cpuinfo": (
         "Xeon", {"avx2", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_int8", "amx_bf16"}))
     assert sysinfo.cpu_isa() == "amx"
     monkeypatch.setenv(sysinfo.ISA_CAP_ENV, "AVX512_CORE_VNNI")
     assert sysinfo.cpu_isa() == "avx512_vnni"
+    assert cpu.engine_isa("openvino") == "avx512_vnni"  # oneDNN obeys the cap
+    assert cpu.engine_isa("onnxruntime") == "amx"  # MLAS has no cap: it runs the CPU's own kernels
     monkeypatch.setenv(sysinfo.ISA_CAP_ENV, "AVX2")
     assert sysinfo.cpu_isa() == "avx2"
 

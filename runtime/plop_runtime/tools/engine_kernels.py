@@ -30,7 +30,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ..errors import EngineError
-from .sysinfo import cpu_isa
+from ..cpu import cpu_isa, engine_isa
 
 OV_HEAVY = ("Convolution", "GroupConvolution", "Deconvolution", "FullyConnected", "MatMul")
 ORT_INTEGER = ("QLinearConv", "ConvInteger", "QLinearMatMul", "MatMulInteger", "MatMulIntegerToFloat", "QGemm",
@@ -52,7 +52,7 @@ def _summary(layers: list[dict[str, Any]], precision: str, engine: str, intended
     convs = [l for l in heavy if "conv" in l["type"].lower()]
     conv_int = [l for l in convs if l["integer"]]
     report: dict[str, Any] = {
-        "engine": engine, "isa": cpu_isa(),
+        "engine": engine, "isa": engine_isa(engine),
         "heavy_layers": len(heavy), "integer_layers": len(integer), "float_layers": len(floats),
         "conv_layers": len(convs), "conv_integer": len(conv_int),
         "primitives": dict(Counter(l["primitive"] for l in heavy).most_common()),

@@ -6,36 +6,8 @@ import os
 import platform
 from importlib import metadata
 
-CPU_FLAGS_OF_INTEREST = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_tile", "amx_int8",
-                         "amx_bf16", "amx_fp16")
-# oneDNN's dispatcher cap (the ONEDNN_MAX_CPU_ISA environment variable, read by OpenVINO's and torch's
-# oneDNN at their first kernel choice) -> the flags of CPU_FLAGS_OF_INTEREST a CPU of that ISA has.
-# Under a cap, cpu_info reports only these, so nothing above the cap is assumed for the run.
-ISA_CAPS: dict[str, tuple[str, ...]] = {
-    "AVX512_CORE_AMX": CPU_FLAGS_OF_INTEREST,
-    "AVX512_CORE_BF16": ("avx2", "avx512f", "avx512_vnni", "avx512_bf16"),
-    "AVX512_CORE_VNNI": ("avx2", "avx512f", "avx512_vnni"),
-    "AVX2_VNNI": ("avx2", "avx_vnni"),
-    "AVX2": ("avx2",),
-}
-ISA_CAP_ENV = "ONEDNN_MAX_CPU_ISA"
-OV_ISA_CAP_ENV = "OV_CPU_MAX_ISA"  # OpenVINO's own kernels (release builds from 2026.x); set to the same value
-
-
-def read_cpuinfo(path: str = "/proc/cpuinfo") -> tuple[str | None, set[str]]:
-    """The first CPU's model name (None if not given) and flags from ``path``; (None, set()) where it
-    cannot be read."""
-    model = None
-    try:
-        with open(path) as f:
-            for line in f:
-                if line.startswith("model name") and model is None:
-                    model = line.split(":", 1)[1].strip()
-                elif line.startswith("flags"):
-                    return model, set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return model, set()
+from ..cpu import (CPU_FLAGS_OF_INTEREST, ISA_CAP_ENV, ISA_CAPS, ISA_CLASSES, OV_ISA_CAP_ENV, cpu_isa,  # noqa: F401
+                   read_cpuinfo)
 
 
 def cpu_info() -> dict:
@@ -52,24 +24,6 @@ def cpu_info() -> dict:
     if cap is not None:
         info |= {"isa_cap": cap, "native_flags": native}
     return info
-
-
-# The ISA classes INT8 kernels are chosen by (oneDNN's dispatch, widest first): what a kernel report,
-# a recipe's intended kernels and the tests key their expectations on. Each needs all of its flags.
-ISA_CLASSES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("amx", ("amx_tile", "amx_int8")),
-    ("avx512_vnni", ("avx512f", "avx512_vnni")),
-    ("avx512", ("avx512f",)),
-    ("avx2_vnni", ("avx2", "avx_vnni")),
-    ("avx2", ("avx2",)),
-)
-
-
-def cpu_isa(flags: list[str] | tuple[str, ...] | set[str] | None = None) -> str:
-    """The widest ISA class of :data:`ISA_CLASSES` the CPU (or ``flags``) has, under the run's oneDNN cap
-    (``cpu_info()["flags"]`` already leaves out what the cap forbids); ``"generic"`` below AVX2."""
-    have = set(cpu_info()["flags"] if flags is None else flags)
-    return next((name for name, need in ISA_CLASSES if have.issuperset(need)), "generic")
 
 
 def library_versions(names: tuple[str, ...] = ("plop-runtime", "numpy", "onnxruntime", "openvino",
