@@ -47,6 +47,8 @@ from .errors import (BundleFileError, BundleNotFoundError, ConfigError, Integrit
                      UnsafePathError)
 from .files import open_regular
 from .release import RELEASE_KEY, RELEASE_SCHEMA, Release, ReleaseState, check_expiry
+from .selfcheck import SCHEMA as SELF_CHECK_SCHEMA, SELF_CHECK_KEY
+from .verdicts import ENGINES_KEY, SCHEMA as ENGINES_SCHEMA
 from .spec import (INPUT_NAMES, MANIFEST_FORMAT, MANIFEST_SCHEMA, ONNX_METADATA_KEY, OUTPUT_NAMES, VARIANTS,
                    input_spec, inputs_for, output_spec, resolve_shape)
 
@@ -534,6 +536,8 @@ MANIFEST_JSON_SCHEMA: dict[str, Any] = {
         "exporter": {"type": "string", "maxLength": 200},
         "created": {"type": "string", "maxLength": 200},
         RELEASE_KEY: RELEASE_SCHEMA,
+        SELF_CHECK_KEY: SELF_CHECK_SCHEMA,
+        ENGINES_KEY: ENGINES_SCHEMA,
     },
 }
 
@@ -808,6 +812,10 @@ def _load(path: str | Path, trusted_keys: Iterable[Any] | None, max_file_bytes: 
                             f"outputs read, {sorted(needed)}")
 
     files = manifest["files"]
+    self_check = manifest.get(SELF_CHECK_KEY)
+    if self_check is not None and self_check["file"] not in files:
+        raise ManifestError(f"{manifest_path}: self_check names files.{self_check['file']}, which plop.json does not "
+                            f"list; the bundle is incomplete: re-export it")
     for key, entry in files.items():  # check every reference before reading any
         safe_join(root, entry["path"], f"plop.json files.{key}")
     model_bytes = _read_verified(root, files["model"], "model", max_file_bytes)

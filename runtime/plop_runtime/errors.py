@@ -178,3 +178,17 @@ class AccuracyGateError(ExportError):
 class VerificationError(ExportError):
     """A graph fails a check of the verifier beyond accuracy: a branch code departs from the float
     model's, or its response to an ablated input does not follow the float model's."""
+
+
+class SelfCheckError(EngineError):
+    """The bundle's reference inputs, run at load on this engine and CPU, leave the tolerance the export verified
+    (an ISA or engine that computes the INT8 arithmetic differently). ``engine``, ``isa``, and per failing output
+    its ``figures`` and ``tolerance``."""
+
+    def __init__(self, message: str, *, engine: str, isa: str, figures: dict, tolerance: dict) -> None:
+        super().__init__(message)
+        self.engine, self.isa, self.figures, self.tolerance = engine, isa, figures, tolerance
+
+
+class EngineNotVerifiedError(EngineError):
+    """The engine asked for failed the bundle's verification at export (plop.json ``engines``)."""

@@ -47,7 +47,8 @@ def _export(variant: str, seed: int, precision: str, external: bool) -> tuple[Pa
         return src / "b", model
     manifest = json.loads((src / "b" / "plop.json").read_text())
     manifest.pop("files")
-    write_bundle(src / "ext", src / "b" / "model.onnx", manifest, external_data=True)
+    write_bundle(src / "ext", src / "b" / "model.onnx", manifest, external_data=True,
+                 extra_files={"reference": src / "b" / "reference.bin"})
     return src / "ext", model
 
 

@@ -15,6 +15,7 @@ from typing import Any
 from ..bundle import Bundle
 from ..errors import EngineError, EngineUnavailableError
 from .base import Runner
+from ..verdicts import check_allowed
 
 
 @dataclass(frozen=True)
@@ -66,29 +67,46 @@ def runner_class(name: str) -> type[Runner]:
     return getattr(module, entry.cls)
 
 
-def create_runner(name: str, bundle: Bundle, threads: int = 2, **options: Any) -> Runner:
+SELF_CHECK_POLICIES = ("enforce", "report", "off")
+
+
+def create_runner(name: str, bundle: Bundle, threads: int = 2, *, self_check: str = "enforce",
+                  verified_only: bool = True, **options: Any) -> Runner:
     """An (inactive) runner of engine ``name`` for ``bundle``; options go to the runner.
+
+    verified_only: refuse an engine the bundle's export verified and refused (plop.json ``engines``,
+    :mod:`plop_runtime.verdicts`) with EngineNotVerifiedError; ``plop-verify`` passes False to
+    check such an engine again. self_check: what :meth:`Runner.activate` does with the bundle's
+    reference inputs (:mod:`plop_runtime.selfcheck`): "enforce" refuses a bundle whose outputs leave the
+    verified tolerance (SelfCheckError), "report" only records the result in ``runner.self_check``,
+    "off" skips it (the export, on a graph not bundled yet).
 
     ``name="auto"``: :func:`plop_runtime.engines.auto.choose_engine` times the installed CPU engines
     and returns the fastest one's runner, already active, with the choice (what, why, the timings)
     in its ``engine_choice`` attribute; options are ``candidates``, ``warmup``, ``runs``, ``budget_s``
     and per-engine ``options``.
     """
+    if self_check not in SELF_CHECK_POLICIES:
+        raise EngineError(f"self_check must be one of {list(SELF_CHECK_POLICIES)}, got {self_check!r}")
     if name == "auto":
         from .auto import choose_engine
 
         try:
-            choice = choose_engine(bundle, threads=threads, **options)
+            choice = choose_engine(bundle, threads=threads, self_check=self_check, **options)
         except TypeError as exc:
             raise EngineError(f"engine 'auto' does not take these options: {exc}") from None
         runner = choice.runner
         runner.engine_choice = choice
         return runner
     cls = runner_class(name)
+    if verified_only:
+        check_allowed(bundle.manifest, name, f"bundle {bundle.path}")
     try:
-        return cls(bundle, threads=threads, **options)
+        runner = cls(bundle, threads=threads, **options)
     except TypeError as exc:
         raise EngineError(f"engine {name!r} does not take these options: {exc}") from None
+    runner.self_check_policy = self_check
+    return runner
 
 
 __all__ = ["ENGINES", "EngineEntry", "Runner", "available_engines", "create_runner", "register_engine",

@@ -23,8 +23,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..bundle import Bundle
-from ..errors import EngineError, EngineUnavailableError
+from ..errors import EngineError, EngineUnavailableError, SelfCheckError
 from .base import Runner
+from ..verdicts import auto_candidates
 
 DEFAULT_CANDIDATES = ("openvino", "onnxruntime")  # CPU engines, in the order tried
 
@@ -84,8 +85,12 @@ def _median_ms(runner: Runner, feeds: dict[str, np.ndarray], warmup: int, runs: 
 
 def choose_engine(bundle: Bundle, threads: int = 2, candidates: Sequence[str] = DEFAULT_CANDIDATES, *,
                   warmup: int = 2, runs: int = 5, budget_s: float = 2.0,
-                  options: dict[str, dict[str, Any]] | None = None) -> EngineChoice:
+                  options: dict[str, dict[str, Any]] | None = None, self_check: str = "enforce") -> EngineChoice:
     """Time each installed candidate on ``bundle``; return the choice with the winner's runner active.
+
+    Only the candidates the bundle's export verified and passed are tried when its manifest records
+    verdicts (:func:`plop_runtime.verdicts.auto_candidates`); a candidate whose load-time
+    self-check fails on this CPU (:mod:`plop_runtime.selfcheck`) is skipped with the figure that failed.
 
     options: per-engine runner options (e.g. ``{"onnxruntime": {"spinning": False}}``).
     budget_s: the most time spent timing one engine (after its warm-up). Raises
@@ -99,14 +104,17 @@ def choose_engine(bundle: Bundle, threads: int = 2, candidates: Sequence[str] = 
         raise EngineError("'auto' cannot be its own candidate")
     feeds = trial_feeds(bundle)
     timings: dict[str, float] = {}
-    skipped: dict[str, str] = {}
+    candidates, skipped = auto_candidates(bundle.manifest, candidates)
     best: tuple[float, str, Runner] | None = None
     for name in candidates:
         try:
-            runner = create_runner(name, bundle, threads=threads, **(options or {}).get(name, {}))
+            runner = create_runner(name, bundle, threads=threads, self_check=self_check, **(options or {}).get(name, {}))
             runner.activate()
         except EngineUnavailableError as exc:
             skipped[name] = str(exc).split(":")[-1].strip() or "not installed"
+            continue
+        except SelfCheckError as exc:
+            skipped[name] = f"failed the load-time self-check on this CPU: {exc}"[:400]
             continue
         except EngineError as exc:
             skipped[name] = f"could not build: {exc}"[:200]

@@ -59,6 +59,8 @@ class Runner(ABC):
         self.dim_bounds: dict[str, tuple[int, int | None]] = {"batch": (1, None), "neighbours": (1, None)}
         self.is_active = False
         self._last_time: float | None = None
+        self.self_check_policy = "enforce"  # create_runner sets it; see plop_runtime.selfcheck
+        self.self_check = None  # the SelfCheckResult of the last activate()
 
     # -- lifecycle -------------------------------------------------------------------------------
     def activate(self) -> "Runner":
@@ -75,11 +77,21 @@ class Runner(ABC):
                 outputs = self.probe_impl(feeds)
                 self.check_outputs(outputs, feeds, when="at load, on a probe inference")
                 self.check_probe_values(outputs)
+                self._self_check()
             except BaseException:
                 self.deactivate_impl()
                 raise
             self.is_active = True
         return self
+
+    def _self_check(self) -> None:
+        """The bundle's reference inputs on this engine and CPU against the float outputs it ships
+        (:func:`plop_runtime.selfcheck.run_self_check`), as ``self_check_policy`` says."""
+        if self.self_check_policy == "off":
+            return
+        from ..selfcheck import run_self_check
+
+        self.self_check = run_self_check(self, enforce=self.self_check_policy == "enforce")
 
     def deactivate(self) -> None:
         """Release the session (idempotent)."""
