@@ -13,7 +13,7 @@ from plop_runtime.spec import OUTPUT_NAMES
 from plop_runtime.tools.keys_cli import add_release_arguments, release_from_args
 
 from .onnx_export import DEFAULT_OPSET, EXPORTERS
-from .quantize import ACTIVATION_TYPES, CALIB_METHODS, HEAD_POLICIES
+from .quantize import ACTIVATION_TYPES, CALIB_METHODS, HEAD_POLICIES, WEIGHT_TYPES
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,8 +37,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "every ISA measured; qint8 with a zero point falls back to float on OpenVINO)")
     p.add_argument("--activation-symmetric", action="store_true",
                    help="symmetric activation ranges (zero point 0 / 128); default asymmetric")
+    p.add_argument("--reduce-range", action="store_true",
+                   help="7-bit weights (for x86 CPUs without VNNI, whose u8 x s8 products saturate 16-bit sums)")
+    p.add_argument("--weight-type", choices=WEIGHT_TYPES, default="qint8",
+                   help="INT8 weight type (default qint8; quint8: ONNX Runtime's exact but slower U8U8 kernels)")
+    p.add_argument("--float-layers", metavar="PATTERNS", default="",
+                   help="comma-separated module paths whose layers stay in float (e.g. image_encoder.,bev_encoder.convs.0)")
+    p.add_argument("--no-recipe-search", action="store_true",
+                   help="ship the recipe as given or fail; by default, when it fails a gate on an engine, the export "
+                        "tries the next recipe of this CPU's ISA-class search (reduced-range weights, ...) and "
+                        "records what each measured")
+    p.add_argument("--int8-if-faster", action="store_true",
+                   help="ship INT8 only where it is measured faster than FP32 on the fastest verified engine of this "
+                        "CPU, else FP32 (e.g. ONNX Runtime alone on an AVX2 CPU without VNNI); the timings are "
+                        "recorded either way")
     p.add_argument("--heads", choices=HEAD_POLICIES, default="measure",
-                   help="output heads in float, int8, or measure both and choose (default)")
+                   help="output heads: their last layers in float, int8, or measure both and choose (default); float-all: "
+                        "every head layer after the branch codes in float (a few MFLOPs; what the AVX2 search picks)")
     p.add_argument("--all-heads", action="store_true",
                    help="keep the PyTorch form of the ego heads (all four command heads run, a one-hot picks one); "
                         "by default only the commanded head runs (ONNX If), 0.6-0.8 ms less per inference at the "
@@ -58,6 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report-only", metavar="CHECKS", default="",
                    help="verifier checks to measure and record without refusing the bundle, comma-separated, from "
                         "accuracy,branches,sensitivity (for a checkpoint that is not trained yet)")
+    p.add_argument("--engine", metavar="ENGINES", default="",
+                   help="engines to verify the bundle on, comma-separated (default: every installed CPU engine, "
+                        "onnxruntime,openvino: engine='auto' may pick any of them in the car)")
+    p.add_argument("--exclude-failing-engines", action="store_true",
+                   help="an engine that fails the verification is recorded in plop.json as not allowed for this bundle "
+                        "(the runtime refuses it, engine='auto' never picks it) instead of failing the export; at least "
+                        "one engine must pass")
     p.add_argument("--tensorrt", action="store_true",
                    help="also build a TensorRT plan and ship it in the bundle (needs an NVIDIA GPU; skipped elsewhere)")
     p.add_argument("--tensorrt-precision", choices=TENSORRT_PRECISIONS, default=None,
@@ -101,7 +123,12 @@ def main(argv: list[str] | None = None) -> int:
             min_top_mode_agreement=args.min_top_mode_agreement / 100.0, tensorrt=args.tensorrt,
             tensorrt_precision=args.tensorrt_precision, progress=not args.quiet,
             sign_key=args.sign, select_head=not args.all_heads, release=release,
-            report_only=tuple(c.strip() for c in args.report_only.split(",") if c.strip()))
+            report_only=tuple(c.strip() for c in args.report_only.split(",") if c.strip()),
+            engines=tuple(e.strip() for e in args.engine.split(",") if e.strip()) or None,
+            exclude_failing_engines=args.exclude_failing_engines, recipe_search=not args.no_recipe_search,
+            int8_if_faster=args.int8_if_faster,
+            reduce_range=args.reduce_range, weight_type=args.weight_type,
+            float_layers=tuple(f.strip() for f in args.float_layers.split(",") if f.strip()))
     except PlopError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

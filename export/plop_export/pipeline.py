@@ -12,6 +12,7 @@ a TensorRT plan is built before that write and goes in with it, hashed like mode
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import os
@@ -26,11 +27,14 @@ import onnx
 
 from plop_deploy.model import PLOP
 from plop_runtime.config import PLOPConfig
-from plop_runtime.errors import CheckpointError, ConfigError, DataError, ExportError
+from plop_runtime.cpu import cpu_isa
+from plop_runtime.errors import (AccuracyGateError, CheckpointError, ConfigError, DataError, ExportError,
+                                 VerificationError)
+from plop_runtime.verdicts import ENGINES_KEY
 from plop_runtime.samples import check_sample_config, config_sample_key
 
 from . import bundle as bundle_stage
-from . import onnx_export, quantize as quant_stage, tensorrt as trt_stage, verify
+from . import onnx_export, quantize as quant_stage, references, tensorrt as trt_stage, verify
 from .head_select import select_ego_head
 from .onnx_export import DEFAULT_OPSET, OnnxExportConfig
 from .prune import prune
@@ -56,6 +60,7 @@ class _Stages:
     @contextmanager
     def stage(self, name: str) -> Iterator[None]:
         self.index += 1
+        self.total = max(self.total, self.index)
         log.info("[%d/%d] %s ...", self.index, self.total, name)
         start = time.perf_counter()
         yield
@@ -166,6 +171,8 @@ class ExportConfig:
     select_head: bool = True
     tensorrt: bool = False
     tensorrt_precision: str | None = None
+    recipe_search: bool = True
+    int8_if_faster: bool = False
     version: int = EXPORT_CONFIG_VERSION
 
     def __post_init__(self) -> None:
@@ -190,12 +197,16 @@ class ExportConfig:
     def from_options(cls, *, variant: str | None = None, keep: tuple[str, ...] | list[str] | None = None,
                      precision: str = "fp32", recipe: str | None = None, calib_data: Any = None,
                      calib_samples: int = 64, calib_method: str = "minmax", activation_type: str = "quint8",
-                     activation_symmetric: bool = False, heads: str = "measure", eval_samples: int | None = 200,
+                     activation_symmetric: bool = False, heads: str = "measure", reduce_range: bool = False,
+                     weight_type: str = "qint8", float_layers: tuple[str, ...] | list[str] = (),
+                     eval_samples: int | None = 200,
                      parity_samples: int = 4, opset: int = DEFAULT_OPSET, exporter: str = "torchscript",
                      max_accuracy_loss: float = 0.02,
                      min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT, tensorrt: bool = False,
                      tensorrt_precision: str | None = None, select_head: bool = True,
-                     report_only: tuple[str, ...] | list[str] = ()) -> "ExportConfig":
+                     report_only: tuple[str, ...] | list[str] = (), engines: tuple[str, ...] | list[str] | None = None,
+                     exclude_failing_engines: bool = False, recipe_search: bool = True,
+                     int8_if_faster: bool = False) -> "ExportConfig":
         """The config of ``plop-export``'s flat options (:func:`export_bundle`'s keyword form). An INT8
         export without a recipe takes static-qdq when ``calib_data`` is given."""
         if precision == "int8":
@@ -206,14 +217,17 @@ class ExportConfig:
             raise ExportError(f"recipe {recipe!r} given for an fp32 export; add --int8 or drop the recipe")
         checks = VerifyConfig(parity_samples=parity_samples, eval_samples=eval_samples,
                               max_accuracy_loss=max_accuracy_loss, min_top_mode_agreement=min_top_mode_agreement,
-                              report_only=tuple(report_only))
+                              report_only=tuple(report_only), exclude_failing_engines=exclude_failing_engines,
+                              **({"engines": tuple(engines)} if engines else {}))
         quant = (QuantConfig(recipe=recipe, calib_method=calib_method, calib_samples=calib_samples,
                                          activation_type=activation_type, activation_symmetric=activation_symmetric,
-                                         heads=heads)
+                                         heads=heads, reduce_range=reduce_range, weight_type=weight_type,
+                                         float_layers=tuple(float_layers))
                  if precision == "int8" and recipe is not None else None)
         return cls(variant=variant, keep=tuple(keep) if keep else None, precision=precision,
                    onnx=OnnxExportConfig(opset=opset, exporter=exporter), quant=quant, verify=checks,
-                   select_head=select_head, tensorrt=tensorrt, tensorrt_precision=tensorrt_precision)
+                   select_head=select_head, tensorrt=tensorrt, tensorrt_precision=tensorrt_precision,
+                   recipe_search=recipe_search, int8_if_faster=int8_if_faster)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON form (the manifest's ``export_config``); :meth:`from_dict` reads it back."""
@@ -221,7 +235,8 @@ class ExportConfig:
                 "precision": self.precision, "onnx": asdict(self.onnx),
                 "quant": asdict(self.quant) if self.quant is not None else None, "verify": asdict(self.verify),
                 "select_head": self.select_head, "tensorrt": self.tensorrt,
-                "tensorrt_precision": self.tensorrt_precision}
+                "tensorrt_precision": self.tensorrt_precision, "recipe_search": self.recipe_search,
+                "int8_if_faster": self.int8_if_faster}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ExportConfig":
@@ -263,7 +278,8 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
     config: an :class:`ExportConfig`, or its flat options as keywords (variant, keep, precision,
     recipe, calib_samples, calib_method, activation_type, activation_symmetric, heads, eval_samples,
     parity_samples, opset, exporter, max_accuracy_loss, min_top_mode_agreement, tensorrt,
-    tensorrt_precision, select_head, report_only: :meth:`ExportConfig.from_options`), not both.
+    tensorrt_precision, select_head, report_only, engines (verified on; default every installed CPU
+    engine), exclude_failing_engines: :meth:`ExportConfig.from_options`), not both.
     calib_data: calibration samples of the static-qdq recipe (a dataset folder, train split read,
     or a SampleSource). eval_data: dataset (or SampleSource) for the accuracy check and the head
     policy: its val split, else test; defaults to ``calib_data``'s. A dataset folder's test split,
@@ -283,7 +299,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
 
         sign_key = load_private_key(sign_key)
     out = Path(out).absolute()
-    stages = _Stages(total=6 + (config.precision == "int8") + bool(config.tensorrt))
+    stages = _Stages(total=7 + (config.precision == "int8") + bool(config.tensorrt))
     start = time.perf_counter()
 
     with stages.stage("load checkpoint"):
@@ -310,18 +326,20 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
         reports: dict[str, Any] = {"prune": pruned.report.to_dict(), "parity": {"fp32": parity_fp32.to_dict()},
                                    "ego_head_selection": head_selection}
 
-        final_path, plain_path, quantization = fp32_ship, fp32_path, None
-        if config.quant is not None:
-            with stages.stage(f"INT8 quantisation ({config.quant.recipe})"):
-                final_path, plain_path, quantization = _quantise(fp32_path, work, config, sources, pruned, feeds,
-                                                                 cases, reports, progress)
-        with stages.stage("verify"):
-            _verify(sources, pruned, final_path, config, reports, progress, calib_data)
+        config, final_path, plain_path, quantization, verdicts = _search(
+            config, stages, fp32_ship, fp32_path, work, sources, pruned, feeds, cases, reports, progress, calib_data)
+        with stages.stage("self-check references"):
+            reference = work / references.FILE_NAME
+            allowed = tuple(e for e, v in verdicts.items() if v["allowed"]) if verdicts else config.verify.engines
+            self_check = references.build_references(
+                pruned, verify.graph_bundle(final_path, pruned, precision=config.precision), feeds, allowed,
+                reference)
 
-        extra_files, plan_info = {}, None
+        extra_files, plan_info = {references.FILE_KEY: reference}, None
         if config.tensorrt:
             with stages.stage("TensorRT"):
-                extra_files, plan_info = _tensorrt(plain_path, work, config, pruned, reports)
+                trt_files, plan_info = _tensorrt(plain_path, work, config, pruned, reports)
+            extra_files.update(trt_files)
 
         with stages.stage("bundle"):
             reports["timings_s"] = dict(stages.timings)
@@ -332,6 +350,9 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
                 export_config=config.to_dict())
             if plan_info is not None:
                 manifest[trt_stage.trt.MANIFEST_KEY] = plan_info
+            if verdicts:
+                manifest[ENGINES_KEY] = verdicts
+            manifest[references.SELF_CHECK_KEY] = self_check
             manifest["reports"]["kernels_observed"] = verify.observe_kernels(final_path, manifest, feeds[0])
             log.info("kernels on this CPU: %s", verify.kernels_line(manifest["reports"]["kernels_observed"]))
             bundle_stage.write_bundle(out, final_path, manifest, sign_key=sign_key, extra_files=extra_files,
@@ -341,6 +362,121 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
 
     log.info("export finished in %.1f s: %s", time.perf_counter() - start, out)
     return out
+
+
+def _search(config: ExportConfig, stages: _Stages, fp32_ship: Path, fp32_path: Path, work: Path, sources: _Sources,
+            pruned, feeds, cases, reports: dict[str, Any], progress: bool, calib_data: Any):
+    """Quantise (INT8) and verify, trying the recipes of this CPU's search in order
+    (:func:`plop_export.quantize.search_variants`) until one passes every gate on every engine verified.
+
+    Returns (the config that built the bundle, the graph to ship, the same with every head, the manifest's
+    quantization entry with the search record, plop.json's ``engines``). An FP32 export, or
+    ``recipe_search=False``, makes one attempt. The last attempt's gate error is raised, with what each
+    recipe tried measured.
+    """
+    if config.quant is None:
+        with stages.stage("verify"):
+            return config, fp32_ship, fp32_path, None, _verify(sources, pruned, fp32_ship, config, reports, progress,
+                                                               calib_data)
+    isa = cpu_isa()
+    variants = quant_stage.search_variants(config.quant, isa) if config.recipe_search else [("as given", config.quant)]
+    tried: list[dict[str, Any]] = []
+    for i, (name, quant) in enumerate(variants):
+        attempt = dataclasses.replace(config, quant=quant) if quant is not None else dataclasses.replace(
+            config, precision="fp32", quant=None)
+        start = time.perf_counter()
+        try:
+            if quant is not None:
+                with stages.stage(f"INT8 quantisation ({quant.recipe}, {name})"):
+                    final_path, plain_path, quantization = _quantise(fp32_path, work, attempt, sources, pruned, feeds,
+                                                                     cases, reports, progress)
+            else:
+                final_path, plain_path, quantization = fp32_ship, fp32_path, None
+                reports["parity"].pop("int8", None)
+            with stages.stage("verify"):
+                verdicts = _verify(sources, pruned, final_path, attempt, reports, progress, calib_data)
+        except (AccuracyGateError, VerificationError) as exc:
+            tried.append({"recipe": name, "passed": False, "seconds": round(time.perf_counter() - start, 1),
+                          "failures": [c.to_dict() for c in getattr(exc, "failures", [])][:20], "error": str(exc)[:1500]})
+            if i == len(variants) - 1:
+                summary = "; ".join(f"{t['recipe']}: {t['error'][:200]}" for t in tried)
+                raise type(exc)(f"{exc}\nno recipe of the {isa} search passed on {', '.join(config.verify.engines)} "
+                                f"({len(tried)} tried: {summary})") from None
+            log.warning("recipe %r fails the gate on this %s CPU (%s); trying %r", name, isa, str(exc)[:300],
+                        variants[i + 1][0])
+            continue
+        tried.append({"recipe": name, "passed": True, "seconds": round(time.perf_counter() - start, 1)})
+        allowed = tuple(e for e, v in verdicts.items() if v["allowed"]) or config.verify.engines
+        if quantization is not None:
+            speed = _int8_speed(fp32_ship, final_path, pruned, attempt.precision, allowed)
+            quantization["speed_vs_fp32"] = speed
+            if config.int8_if_faster and not speed["int8_faster"]:
+                log.warning("INT8 is not faster than FP32 on this %s CPU (%s): the bundle ships FP32 "
+                            "(--int8-if-faster)", isa, speed["summary"])
+                attempt = dataclasses.replace(config, precision="fp32", quant=None)
+                final_path, plain_path, quantization = fp32_ship, fp32_path, None
+                reports["parity"].pop("int8", None)
+                with stages.stage("verify (FP32)"):
+                    verdicts = _verify(sources, pruned, final_path, attempt, reports, progress, calib_data)
+                tried.append({"recipe": "fp32", "passed": True, "why": f"INT8 not faster: {speed['summary']}"})
+                name = "fp32"
+        record = {"isa": isa, "engines": list(config.verify.engines), "enabled": config.recipe_search,
+                  "order": [n for n, _ in variants], "tried": tried, "chosen": name,
+                  "why": (f"the first recipe of the {isa} search that passed every gate on "
+                          f"{', '.join(e for e, v in verdicts.items() if v['allowed']) or 'the engines verified'}"
+                          if config.recipe_search else "recipe search disabled (--no-recipe-search)")}
+        reports["recipe_search"] = record
+        if quantization is not None:
+            quantization["search"] = record
+        else:
+            log.warning("no INT8 recipe held on this %s CPU: the bundle ships FP32 (%s)", isa, record["why"])
+        return attempt, final_path, plain_path, quantization, verdicts
+    raise AssertionError("unreachable: the search has at least one recipe")
+
+
+def _int8_speed(fp32_path: Path, int8_path: Path, pruned, precision: str, engines: tuple[str, ...],
+                runs: int = 15) -> dict[str, Any]:
+    """The INT8 graph's engine latency against the FP32 graph's on each engine, on this CPU (median of
+    ``runs`` after a warm-up, both timed in turn): on an AVX2 CPU without VNNI ONNX Runtime runs INT8
+    convolutions slower than FP32 ones (measured 0.85x on the main job's graph, OpenVINO 2.36x faster), so
+    whether INT8 pays is measured where the export runs, recorded, and said when it does not."""
+    from plop_runtime.cpu import engine_isa
+    from plop_runtime.engines import create_runner
+    from plop_runtime.engines.auto import trial_feeds
+    from plop_runtime.errors import PlopError
+
+    per: dict[str, Any] = {}
+    for engine in engines:
+        times = {}
+        try:
+            for label, path, prec in (("fp32", fp32_path, "fp32"), ("int8", int8_path, precision)):
+                bundle = verify.graph_bundle(path, pruned, precision=prec)
+                feeds = trial_feeds(bundle)
+                with create_runner(engine, bundle, threads=2, self_check="off", verified_only=False) as runner:
+                    for _ in range(3):
+                        runner.infer(feeds, check=False)
+                    samples = []
+                    for _ in range(runs):
+                        runner.infer(feeds, check=False)
+                        samples.append(runner.last_inference_time())
+                times[label] = 1e3 * float(sorted(samples)[len(samples) // 2])
+        except PlopError as exc:
+            per[engine] = {"skipped": str(exc)[:200]}
+            continue
+        per[engine] = {"isa": engine_isa(engine), "fp32_ms": round(times["fp32"], 3), "int8_ms": round(times["int8"], 3),
+                       "speedup": round(times["fp32"] / times["int8"], 2)}
+    timed = {e: v for e, v in per.items() if "speedup" in v}
+    best_int8 = min((v["int8_ms"] for v in timed.values()), default=None)
+    best_fp32 = min((v["fp32_ms"] for v in timed.values()), default=None)
+    faster = best_int8 is None or best_int8 < best_fp32
+    summary = ", ".join(f"{e} {v['int8_ms']:.2f} ms INT8 vs {v['fp32_ms']:.2f} ms FP32 ({v['speedup']}x)"
+                        for e, v in timed.items())
+    for engine, v in timed.items():
+        if v["speedup"] < 1.0:
+            log.warning("INT8 runs %.2fx the FP32 speed on %s on this %s CPU (%.2f ms against %.2f ms)", v["speedup"],
+                        engine, v["isa"], v["int8_ms"], v["fp32_ms"])
+    return {"engines": per, "int8_faster": faster, "summary": summary,
+            "method": f"median of {runs} engine-only inferences after 3, batch 1, 2 threads, at export"}
 
 
 def _load(checkpoint: str | Path | PLOP, config: ExportConfig, calib_data: Any, eval_data: Any) -> _Sources:
@@ -389,19 +525,20 @@ def _quantise(fp32_path: Path, work: Path, config: ExportConfig, sources: _Sourc
 
 
 def _verify(sources: _Sources, pruned, final_path: Path, config: ExportConfig, reports: dict[str, Any],
-            progress: bool, calib_data: Any) -> None:
+            progress: bool, calib_data: Any) -> dict[str, dict]:
     """The verifier of plop-verify (:func:`plop_export.verify.verify_graph`) on the graph to ship, on the
-    held-out split: accuracy (gated; where the gate read val, the dataset's test split is scored and
-    only reported), every branch code and every ablation response. Raises AccuracyGateError or
-    VerificationError when a check fails."""
-    checks = ("accuracy", "branches", "sensitivity")
+    held-out split, on every engine of ``config.verify.engines``: accuracy (gated; where the gate read val,
+    the dataset's test split is scored and only reported), every branch code and every ablation response.
+    Returns plop.json's ``engines`` (empty without held-out data: nothing was verified). Raises
+    AccuracyGateError or VerificationError when a check fails (:func:`_judge_engines`)."""
+    checks = ("parity", "accuracy", "branches", "sensitivity")  # parity: on every engine (Polygraphy's covered ORT)
     if sources.held_out is None:
         reason = ("no held-out data: pass --eval-data DATA (test or val split)" if calib_data is None else
                   f"{calib_data} has no test or val split")
-        for key in checks:
+        for key in checks[1:]:
             reports[key] = {"skipped": reason}
         log.warning("accuracy, branch and sensitivity checks skipped: %s", reason)
-        return
+        return {}
     test_set = None
     if sources.split != "test" and isinstance(sources.test_source, (str, Path)):
         try:
@@ -422,9 +559,30 @@ def _verify(sources: _Sources, pruned, final_path: Path, config: ExportConfig, r
     if len(config.verify.engines) > 1:
         reports["verification"]["per_engine"] = report.engines
     log.info("%s", report.table())
-    quant = config.quant
-    report.raise_if_failed(recipe=quant.recipe if quant else None, calib_method=quant.calib_method if quant else None,
-                           report_only=config.verify.report_only)
+    return _judge_engines(report, config)
+
+
+def _judge_engines(report, config: ExportConfig) -> dict[str, dict]:
+    """plop.json's ``engines`` from the verification; raises (every failure named) unless every engine
+    passed, or ``exclude_failing_engines`` was asked for and at least one did (the others are then
+    recorded as not allowed, and the runtime refuses them)."""
+    verify_config, quant = config.verify, config.quant
+    verdicts = report.engine_verdicts(verify_config.report_only)
+    refused = [e for e, v in verdicts.items() if not v["allowed"]]
+    if refused and (not verify_config.exclude_failing_engines or len(refused) == len(verdicts)):
+        hint = ("" if len(refused) == len(verdicts) else
+                f" (fails on {', '.join(refused)} only: --exclude-failing-engines ships the bundle for "
+                f"{', '.join(e for e in verdicts if e not in refused)} alone, recorded as refused on the others)")
+        try:
+            report.raise_if_failed(recipe=quant.recipe if quant else None,
+                                   calib_method=quant.calib_method if quant else None,
+                                   report_only=verify_config.report_only)
+        except (AccuracyGateError, VerificationError) as exc:
+            raise type(exc)(f"{exc}{hint}") from None
+    for engine in refused:
+        log.warning("engine %s refused for this bundle (%s): the runtime will not run it", engine,
+                    verdicts[engine]["reason"])
+    return verdicts
 
 
 def _tensorrt(plain_path: Path, work: Path, config: ExportConfig, pruned, reports: dict[str, Any]):

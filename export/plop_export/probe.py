@@ -38,7 +38,7 @@ import dataclasses
 import onnx
 from onnx import helper
 
-from plop_runtime import spec
+from plop_runtime import selfcheck, spec
 from plop_runtime.bundle import Bundle, IOSpec
 from plop_runtime.errors import ExportError
 
@@ -191,6 +191,8 @@ def probe_bundle(bundle: Bundle) -> tuple[Bundle, dict[str, str]]:
     probe = probe_model(model, branches)
     extra = tuple(IOSpec(OUTPUT_PREFIX + b, "float32", spec.resolve_shape(spec.branch_spec(b), bundle.config))
                   for b in branches if b != "seg")
+    # The copy is not the shipped graph: the load-time self-check's references are not its own.
+    manifest = {k: v for k, v in bundle.manifest.items() if k != selfcheck.SELF_CHECK_KEY}
     copy_ = dataclasses.replace(bundle, model_bytes=probe.SerializeToString(), sha256="(verification copy)",
-                                outputs=bundle.outputs + extra)
+                                outputs=bundle.outputs + extra, manifest=manifest)
     return copy_, {b: output_name(b, branches) for b in branches}

@@ -34,6 +34,7 @@ reports what ran and warns on a float fall-back.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import logging
 import tempfile
@@ -51,7 +52,8 @@ from .onnx_export import count_ops
 
 CALIB_METHODS = ("minmax", "entropy", "percentile")
 ACTIVATION_TYPES = ("qint8", "quint8")
-HEAD_POLICIES = ("float", "int8", "measure")
+WEIGHT_TYPES = ("qint8", "quint8")
+HEAD_POLICIES = ("float", "int8", "measure", "float-all")
 HEAD_ERROR_MARGIN = 0.05  # quantised heads must not raise the output error by more than 5 %
 WEIGHTED_OPS = ("Gemm", "MatMul", "Conv")
 _TAIL_STOPS = ("Shape", "LSTM")  # shape arithmetic and the track encoders are not part of a head's data path
@@ -59,7 +61,15 @@ _TAIL_STOPS = ("Shape", "LSTM")  # shape arithmetic and the track encoders are n
 
 @dataclass(frozen=True)
 class QuantConfig:
-    """One quantisation run. ``calib_samples`` caps how many calibration samples are read."""
+    """One quantisation run. ``calib_samples`` caps how many calibration samples are read.
+
+    reduce_range: 7-bit weights (ONNX Runtime's ``reduce_range``): on x86 CPUs without VNNI the u8 x s8
+    products are summed in pairs into saturating 16-bit integers (``vpmaddubsw``), which 8-bit weights
+    can overflow and 7-bit ones cannot. weight_type "quint8": unsigned weights (ONNX Runtime's U8U8
+    kernels widen to 16 bits before multiplying: exact on AVX2, slower). float_layers: module paths
+    (substrings of a layer's weight name, e.g. ``image_encoder.`` or ``bev_encoder.convs.0``, or of its
+    node name) whose weighted layers stay in float.
+    """
 
     recipe: str = "static-qdq"
     calib_method: str = "minmax"
@@ -70,6 +80,8 @@ class QuantConfig:
     weight_type: str = "qint8"
     heads: str = "measure"
     percentile: float = 99.999
+    reduce_range: bool = False
+    float_layers: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.recipe not in RECIPES:
@@ -78,8 +90,13 @@ class QuantConfig:
             raise ConfigError(f"unknown calibration method {self.calib_method!r}; choose one of {list(CALIB_METHODS)}")
         if self.activation_type not in ACTIVATION_TYPES:
             raise ConfigError(f"activation_type must be one of {list(ACTIVATION_TYPES)}, got {self.activation_type!r}")
-        if self.weight_type != "qint8":
-            raise ConfigError(f"weight_type must be 'qint8' (per-channel symmetric weights), got {self.weight_type!r}")
+        if self.weight_type not in WEIGHT_TYPES:
+            raise ConfigError(f"weight_type must be one of {list(WEIGHT_TYPES)} (per-channel symmetric weights), "
+                              f"got {self.weight_type!r}")
+        if not isinstance(self.float_layers, tuple):
+            object.__setattr__(self, "float_layers", tuple(self.float_layers))
+        if any(not isinstance(p, str) or not p for p in self.float_layers):
+            raise ConfigError(f"float_layers are non-empty node-name substrings, got {list(self.float_layers)}")
         if self.heads not in HEAD_POLICIES:
             raise ConfigError(f"heads must be one of {list(HEAD_POLICIES)}, got {self.heads!r}")
         if self.calib_samples < 1:
@@ -105,7 +122,8 @@ class QuantResult:
                  "calib_samples": self.calib_samples, "per_channel": c.per_channel,
                  "activation_type": c.activation_type if c.recipe == "static-qdq" else "dynamic uint8",
                  "activation_symmetric": c.activation_symmetric if c.recipe == "static-qdq" else False,
-                 "weight_type": c.weight_type, "format": "QDQ" if c.recipe == "static-qdq" else "QOperator (integer ops)",
+                 "weight_type": c.weight_type, "reduce_range": c.reduce_range, "float_layers": list(c.float_layers),
+                 "format": "QDQ" if c.recipe == "static-qdq" else "QOperator (integer ops)",
                  "nodes_excluded": self.nodes_excluded, "ops_quantized": self.ops_quantized,
                  "heads": self.head_decision, "intended_kernels": intended_kernels(c)}
         if c.recipe == "static-qdq" and c.calib_method == "percentile":
@@ -165,6 +183,45 @@ def float_tail_nodes(model: onnx.ModelProto) -> list[str]:
             continue
         stack.extend(node.input)
     return sorted(order)
+
+
+def float_layer_nodes(model: onnx.ModelProto, patterns: tuple[str, ...]) -> list[str]:
+    """The weighted layers (Gemm / MatMul / Conv) whose names contain any of ``patterns``; ConfigError
+    naming a pattern that matches none (a recipe that silently keeps nothing in float would be a lie)."""
+    found: list[str] = []
+    weighted = [n for n in model.graph.node if n.op_type in WEIGHTED_OPS]
+    for pattern in patterns:
+        # Node names carry only the leaf module (/stages.0.0/Conv); the weights carry the full module path.
+        hits = [n.name for n in weighted if pattern in n.name or (len(n.input) > 1 and pattern in n.input[1])]
+        if not hits:
+            raise ConfigError(f"float_layers pattern {pattern!r} matches no Conv / Gemm / MatMul of the graph "
+                              f"(its weights are named like {[n.input[1] for n in weighted if len(n.input) > 1][:3]})")
+        found += hits
+    return sorted(set(found))
+
+
+def head_nodes(model: onnx.ModelProto) -> list[str]:
+    """Every node between the branch codes the heads read (:func:`plop_export.probe.find_branches`) and the
+    graph's outputs: the whole head stacks (ego heads, neighbour head, their coefficient / sigma / softmax
+    tails), not the encoders. A few MFLOPs against the encoders' GFLOPs: ``heads="float-all"`` keeps them in
+    float so that the mixture weights (which mode the car follows) see no rounding beyond their inputs'."""
+    from .probe import find_branches
+
+    outputs = [o.name for o in model.graph.output]
+    codes = {t for b, t in find_branches(model, outputs).items() if b != "seg"}
+    producer = {out: node for node in model.graph.node for out in node.output}
+    seen: set[str] = set()
+    stack = [o for o in outputs if not o.startswith("seg")]
+    while stack:
+        tensor = stack.pop()
+        node = producer.get(tensor)
+        if tensor in codes or node is None or node.name in seen:
+            continue
+        seen.add(node.name)
+        if node.op_type in _TAIL_STOPS:
+            continue
+        stack.extend(node.input)
+    return sorted(seen)
 
 
 def lstm_nodes(model: onnx.ModelProto) -> list[str]:
@@ -265,7 +322,8 @@ def _static(src: Path, dst: Path, config: QuantConfig, feeds: list[dict[str, np.
         quantize_static(str(src), str(dst), calibration_reader(feeds, inputs, len(feeds), progress),
                         quant_format=QuantFormat.QDQ, per_channel=config.per_channel,
                         activation_type=QuantType.QInt8 if config.activation_type == "qint8" else QuantType.QUInt8,
-                        weight_type=QuantType.QInt8, nodes_to_exclude=exclude, calibrate_method=method,
+                        weight_type=QuantType.QInt8 if config.weight_type == "qint8" else QuantType.QUInt8,
+                        reduce_range=config.reduce_range, nodes_to_exclude=exclude, calibrate_method=method,
                         extra_options=extra)
 
 
@@ -274,13 +332,43 @@ def _dynamic(src: Path, dst: Path, config: QuantConfig, exclude: list[str]) -> N
 
     with _quiet():
         quantize_dynamic(str(src), str(dst), per_channel=config.per_channel, weight_type=QuantType.QInt8,
-                         op_types_to_quantize=["MatMul", "LSTM"], nodes_to_exclude=exclude)
+                         reduce_range=config.reduce_range, op_types_to_quantize=["MatMul", "LSTM"],
+                         nodes_to_exclude=exclude)
 
 
 RECIPES: dict[str, str] = {
     "static-qdq": "static QDQ, calibrated; per-channel QInt8 weights; LSTMs and output tails in float",
     "dynamic": "dynamic INT8 without calibration: MatMul/Gemm and LSTM (DynamicQuantizeLSTM); convolutions in float",
 }
+
+
+# The recipe search (plop-export, on by default) --------------------------------------------------
+# INT8 arithmetic differs between ISA classes (plop_runtime.cpu.cpu_isa), so the recipe that holds the gate on
+# one may not on another: the export tries, in order, the variants its CPU's search lists, and keeps the first that
+# passes every gate on every engine verified. Each variant derives from the recipe asked for; None is "ship FP32".
+SEARCH_VARIANTS: dict[str, Callable[[QuantConfig], QuantConfig | None]] = {
+    "as given": lambda q: q,
+    "reduce-range": lambda q: dataclasses.replace(q, reduce_range=True),
+    "reduce-range, float heads": lambda q: dataclasses.replace(q, reduce_range=True, heads="float-all"),
+    "fp32": lambda q: None,
+}
+# Measured on the main job's no-seg checkpoint on an AMD EPYC Zen 3 (AVX2, no VNNI; benchmarks/RECIPES.md,
+# python -m benchmarks.int8_isa): the recipe as given loses +1.85 % (ONNX Runtime) / +2.57 % (OpenVINO) ego
+# confADE, reduced-range weights +1.29 / +1.43 %, reduced-range weights with the head stacks in float -1.03 /
+# -0.75 % (ego minADE -0.04 / -0.02 %) at 2.36x OpenVINO's FP32 speed. So on AVX2 the search starts there. VNNI
+# CPUs (exact int32 sums) lost <= 0.2 % with the recipe as given (Zen 4), which stays their first choice.
+SEARCH: dict[str, tuple[str, ...]] = {
+    "avx2": ("reduce-range, float heads", "reduce-range", "as given", "fp32"),
+    "default": ("as given", "reduce-range, float heads", "fp32"),
+}
+
+
+def search_variants(config: QuantConfig, isa: str) -> list[tuple[str, QuantConfig | None]]:
+    """(name, recipe) in the order the export tries them on a CPU of ISA class ``isa`` (:data:`SEARCH`);
+    the dynamic recipe is tried as given only (it has no calibration to vary)."""
+    if config.recipe != "static-qdq":
+        return [("as given", config)]
+    return [(name, SEARCH_VARIANTS[name](config)) for name in SEARCH.get(isa, SEARCH["default"])]
 
 
 def quantize(fp32_path: str | Path, out_path: str | Path, config: QuantConfig, *, calib=None,
@@ -300,7 +388,7 @@ def quantize(fp32_path: str | Path, out_path: str | Path, config: QuantConfig, *
         pre = tmp / "pre.onnx"
         _preprocess(fp32_path, pre, config.recipe)
         model = onnx.load(str(pre))
-        tail = float_tail_nodes(model)
+        tail = float_tail_nodes(model) + float_layer_nodes(model, config.float_layers)
         lstms = lstm_nodes(model)
         if config.recipe == "dynamic":
             exclude = sorted(set(tail))
@@ -311,7 +399,10 @@ def quantize(fp32_path: str | Path, out_path: str | Path, config: QuantConfig, *
             score = score or output_error(fp32_path, feeds)
             float_heads = sorted(set(tail) | set(lstms))
             decision: dict = {"policy": config.heads, "tail_nodes": len(tail)}
-            if config.heads in ("float", "measure"):
+            if config.heads == "float-all":
+                float_heads = sorted(set(float_heads) | set(head_nodes(model)))
+                decision["head_nodes"] = len(float_heads) - len(lstms)
+            if config.heads in ("float", "measure", "float-all"):
                 _static(pre, out_path, config, feeds, float_heads, progress)
                 exclude = float_heads
             if config.heads == "measure":
@@ -329,8 +420,8 @@ def quantize(fp32_path: str | Path, out_path: str | Path, config: QuantConfig, *
                 _static(pre, out_path, config, feeds, lstms, progress)
                 exclude = lstms
                 decision["chosen"] = "int8"
-            if config.heads == "float":
-                decision["chosen"] = "float"
+            if config.heads in ("float", "float-all"):
+                decision["chosen"] = config.heads
             result = QuantResult(out_path, config, used, exclude, {}, decision)
     quantized = onnx.load(str(out_path))
     ops = {k: count_ops(quantized, k) for k in ("QuantizeLinear", "DequantizeLinear", "DynamicQuantizeLinear",
@@ -400,6 +491,9 @@ HARMLESS_MESSAGES = (
     "Number of tensors :", "Number of histogram bins :", "Number of quantized bins :", "Percentile :",
     "Scenario :",
     "Performing symbolic shape inference",
+    # a head Gemm whose bias is an activation (the one-hot head sum): ONNX Runtime's QGemm fusion skips it,
+    # which costs nothing measurable at these sizes (the heads are a few MFLOPs)
+    "Bias of Gemm node",
 )
 log = logging.getLogger(__name__)
 

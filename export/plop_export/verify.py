@@ -66,6 +66,16 @@ FOLLOWED_TOLERANCE_M = 0.25
 # changed top mode had a margin under 0.0014; issue 25 note).
 PI_TIE = 0.01
 CHECKS = ("parity", "accuracy", "branches", "sensitivity")  # the verifier's checks, in the order they run
+CPU_ENGINES = ("onnxruntime", "openvino")  # the engines a bundle may meet on a car's CPU, verified by default
+
+
+def installed_engines() -> tuple[str, ...]:
+    """The CPU engines installed here (:data:`CPU_ENGINES`): what the export verifies on by default, since
+    ``engine="auto"`` may pick any of them at run time."""
+    from plop_runtime.engines import available_engines
+
+    have = available_engines()
+    return tuple(e for e in CPU_ENGINES if have.get(e))
 log = logging.getLogger("plop_export")
 
 
@@ -76,7 +86,9 @@ class VerifyConfig:
     confADE loss allowed (0.02 = 2 %), the share of agents whose top mode must not change, the
     held-out samples the branch codes and the ablations are compared on, the calibration-like
     samples of the per-layer INT8 report (``plop-verify --layers``), the engines the export verifies
-    on, and the checks (of :data:`CHECKS`) the export only reports instead of refusing the graph."""
+    on (default: every installed CPU engine), whether an engine that fails is recorded as not allowed
+    for the bundle instead of failing the export (``exclude_failing_engines``), and the checks (of
+    :data:`CHECKS`) the export only reports instead of refusing the graph."""
 
     parity_samples: int = 4
     eval_samples: int | None = 200
@@ -84,8 +96,9 @@ class VerifyConfig:
     min_top_mode_agreement: float = MIN_TOP_MODE_AGREEMENT
     branch_samples: int = 16
     layer_samples: int = 8
-    engines: tuple[str, ...] = ("onnxruntime",)
+    engines: tuple[str, ...] = field(default_factory=installed_engines)
     report_only: tuple[str, ...] = ()
+    exclude_failing_engines: bool = False
 
     def __post_init__(self) -> None:
         if self.max_accuracy_loss < 0:
@@ -229,7 +242,8 @@ def open_runner(engine: str, bundle: Bundle, threads: int = 2):
     """An inactive runtime runner of ``engine`` for ``bundle`` (use it as a context manager)."""
     from plop_runtime.engines import create_runner
 
-    return create_runner(engine, bundle, threads=threads, **ENGINE_OPTIONS.get(engine, {}))
+    return create_runner(engine, bundle, threads=threads, self_check="report", verified_only=False,
+                         **ENGINE_OPTIONS.get(engine, {}))
 
 
 def run_all(runner, feeds: list[dict[str, np.ndarray]], *, progress: bool = False, desc: str = "") -> list[dict]:
@@ -820,6 +834,23 @@ class VerifyReport:
                 "engines": self.engines, "skipped": self.skipped, "timings_s": self.timings_s,
                 **({"layers": self.layers.to_dict()} if self.layers is not None else {})}
 
+    def engine_verdicts(self, report_only: tuple[str, ...] = ()) -> dict[str, dict]:
+        """plop.json's ``engines`` (:mod:`plop_runtime.verdicts`): per engine verified, allowed or not, and on
+        which ISA class and CPU, with the failures (checks in ``report_only`` do not count)."""
+        from plop_runtime.cpu import cpu_model, engine_isa
+
+        skip = {_CHECK_OF.get(c, c) for c in report_only}
+        out: dict[str, dict] = {}
+        for engine in self.engines:
+            failures = [c for c in self.checks if c.engine == engine and not c.passed and c.check not in skip]
+            named = [f"{c.check} {c.item}: {c.detail}"[:300] for c in failures]
+            isa = engine_isa(engine)
+            out[engine] = {"allowed": not failures,
+                           "verified_on": {isa: {"cpu": cpu_model(), "passed": not failures, "failures": named[:20]}}}
+            if failures:
+                out[engine]["reason"] = f"on {isa}: " + "; ".join(named)[:1000]
+        return out
+
     def table(self) -> str:
         """Every check as a row (check, item, engine, verdict, figures), then the failures named."""
         rows = [("check", "item", "engine", "result", "figures")]
@@ -933,6 +964,14 @@ def verify_graph(model, pruned: PrunedModel, bundle: Bundle, samples: SampleSour
     for engine in engines:
         section = report.engines.setdefault(engine, {})
         with timer(f"{engine}"), open_runner(engine, bundle, threads) as runner:
+            found = runner.self_check
+            if found is not None and found.checked:  # a bundle with references: this CPU's figure against them
+                section["self_check"] = found.to_dict()
+                worst = max(found.figures, key=lambda k: found.figures[k] / max(found.tolerance.get(k, 1e-12), 1e-12))
+                report.checks.append(Check("self-check", f"references on {found.isa}", engine, found.passed,
+                                           found.reason if not found.passed else
+                                           f"worst {worst} {found.figures[worst]:.3g} (tolerance "
+                                           f"{found.tolerance.get(worst, 0):.3g})"))
             if "parity" in checks:
                 feeds, cases, torch_out = ref["parity"]
                 parity = compare(torch_out, run_all(runner, feeds), pruned.outputs, precision=precision, cases=cases)
@@ -979,7 +1018,7 @@ def verify_graph(model, pruned: PrunedModel, bundle: Bundle, samples: SampleSour
             for err in compare_branches(ref["branches"], got, precision):
                 section["branches"][err.name] = err.to_dict()
                 report.checks.append(Check("branch", err.name, engine, err.passed, err.describe()))
-    order = {"parity": 0, "accuracy": 1, "branch": 2, "sensitivity": 3}
+    order = {"self-check": -1, "parity": 0, "accuracy": 1, "branch": 2, "sensitivity": 3}
     items = {**{("branch", n): i for i, n in enumerate(spec.BRANCH_NAMES)},
              **{("sensitivity", n): i for i, n in enumerate(spec.ABLATIONS)}}
     report.checks.sort(key=lambda c: (engines.index(c.engine), order[c.check], items.get((c.check, c.item), 0)))
@@ -1110,7 +1149,7 @@ def observe_kernels(model_path: str | Path, manifest: dict, feeds: dict[str, np.
     observed: dict = {"cpu": cpu_info()["model"]}
     for engine in engines:
         try:
-            with create_runner(engine, bundle, threads=threads) as runner:
+            with create_runner(engine, bundle, threads=threads, self_check="off", verified_only=False) as runner:
                 report = runner.kernel_report(feed)
         except PlopError as exc:  # not installed, or the engine cannot take the graph: say so, do not fail
             observed[engine] = {"skipped": str(exc)[:300]}

@@ -60,9 +60,12 @@ def test_embedded_manifest_and_hash(fp32_bundle):
     assert manifest["files"]["model"]["sha256"] == sha256_file(model_file)
     assert manifest["files"]["model"]["bytes"] == model_file.stat().st_size
     expected = json.loads(json.dumps(manifest))
-    del expected["files"]["model"]["sha256"], expected["files"]["model"]["bytes"]
+    for entry in expected["files"].values():  # the files are hashed after the manifest is embedded
+        del entry["sha256"], entry["bytes"]
     assert embedded == expected
-    assert sorted(os.listdir(fp32_bundle)) == ["model.onnx", "plop.json"]
+    reference = fp32_bundle / manifest["files"]["reference"]["path"]
+    assert manifest["files"]["reference"]["sha256"] == sha256_file(reference)
+    assert sorted(os.listdir(fp32_bundle)) == ["model.onnx", "plop.json", "reference.bin"]
 
 
 def test_bundle_loads_in_runtime_and_onnxruntime(fp32_bundle, tiny_model):
@@ -108,7 +111,7 @@ def test_int8_bundle_replaces_atomically_and_records_quantisation(tiny_checkpoin
     assert manifest["precision"] == "int8" and sha256_file(out / "model.onnx") != first
     q = manifest["quantization"]
     assert q["recipe"] == "static-qdq" and q["calib_samples"] == 4 and q["nodes_excluded"]
-    assert q["heads"]["chosen"] in ("float", "int8")
+    assert q["heads"]["chosen"] in ("float", "int8", "float-all")
     assert manifest["reports"]["parity"]["int8"]["outputs"]["ego_coef"]["p99_abs"] >= 0
     assert manifest["reports"]["accuracy"]["split"] == "test"
     assert embedded["quantization"] == q
@@ -147,7 +150,8 @@ def test_accuracy_gate_fails_a_damaged_int8_model(tiny_model, tiny_config, tmp_p
     out = tmp_path / "gate"
     with pytest.raises(AccuracyGateError, match=r"ego_minADE rises from .* loss > the allowed 2 %; try --calib-method entropy"):
         export_bundle(tiny_model, out, variant="ego-only", precision="int8", calib_data=make_samples(tiny_config, 4),
-                      calib_samples=4, eval_data=make_samples(tiny_config, count=4, seed=7), progress=False)
+                      calib_samples=4, eval_data=make_samples(tiny_config, count=4, seed=7), progress=False,
+                      recipe_search=False)  # every recipe is damaged here: the search would ship FP32
     assert not out.exists()
 
 

@@ -143,11 +143,12 @@ def test_export_refuses_a_broken_camera_path(tiny_checkpoint, data, tmp_path, mo
     out = tmp_path / "refused"
     with pytest.raises((VerificationError, AccuracyGateError), match=r"branch image on onnxruntime: relative error"):
         export_bundle(tiny_checkpoint, out, variant="no-seg", precision="int8", calib_data=data, calib_samples=4,
-                      heads="float", progress=False)
+                      heads="float", progress=False, recipe_search=False)  # the search would move on to FP32
     assert not out.exists()
     # Reported, not gated (plop-export --report-only, for a checkpoint not trained yet): bundled, and it says so.
     kept = export_bundle(tiny_checkpoint, out, variant="no-seg", precision="int8", calib_data=data, calib_samples=4,
-                         heads="float", report_only=("accuracy", "branches", "sensitivity"), progress=False)
+                         heads="float", report_only=("accuracy", "branches", "sensitivity"), progress=False,
+                         recipe_search=False)
     reports = load_bundle(kept).manifest["reports"]
     assert not reports["branches"]["image"]["passed"] and reports["branches"]["bev"]["passed"]
     assert not reports["verification"]["passed"]
@@ -158,7 +159,7 @@ def test_the_manifest_records_every_branch_and_ablation(int8_bundle):
     assert set(reports["branches"]) == {"image", "bev", "ego", "nbr"}
     assert all(b["passed"] for b in reports["branches"].values())
     assert set(reports["sensitivity"]) == set(spec.ABLATIONS)
-    assert reports["verification"]["passed"] and reports["verification"]["engines"] == ["onnxruntime"]
+    assert reports["verification"]["passed"] and reports["verification"]["engines"] == list(ENGINES)
 
 
 def test_another_checkpoint_is_a_clear_error(int8_bundle, tiny_config, data, tmp_path, capsys):
@@ -194,10 +195,14 @@ def test_an_in_memory_export_is_matched_by_its_weights(make_exported_bundle, tin
         verify_bundle(bundle, stranger, data)
 
 
-def test_branches_are_found_in_every_graph_form(make_exported_bundle, int8_bundle, tmp_path):
-    """FP32 (head selection applied), static QDQ (ReLUs folded, codes read after their DequantizeLinear),
-    dynamic INT8 (integer MatMuls with a float rescale, DynamicQuantizeLSTM), ego-only."""
-    forms = {"qdq": load_bundle(int8_bundle),
+def test_branches_are_found_in_every_graph_form(make_exported_bundle, tiny_checkpoint, data, tmp_path):
+    """FP32 (head selection applied), static QDQ (ReLUs folded, codes read after their DequantizeLinear: the
+    recipe as given, whose heads read quantised codes; the AVX2 search keeps the heads float), dynamic INT8
+    (integer MatMuls with a float rescale, DynamicQuantizeLSTM), ego-only."""
+    qdq = export_bundle(tiny_checkpoint, tmp_path / "qdq", variant="no-seg", precision="int8", calib_data=data,
+                        calib_samples=4, heads="measure", recipe_search=False, progress=False,
+                        report_only=("accuracy", "branches", "sensitivity"))
+    forms = {"qdq": load_bundle(qdq),
              "fp32": load_bundle(make_exported_bundle(tmp_path, variant="no-seg")),
              "dynamic": load_bundle(make_exported_bundle(tmp_path, variant="no-seg", precision="int8")),
              "ego-only": load_bundle(make_exported_bundle(tmp_path, variant="ego-only"))}
