@@ -19,6 +19,8 @@ and torch.export trace it and the exporter can prune outputs from the traced gra
 
 from __future__ import annotations
 
+import logging
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -34,6 +36,8 @@ def _conv_block(cin: int, cout: int, depth: int) -> nn.Sequential:
         layers += [nn.Conv2d(cin if i == 0 else cout, cout, 3, padding=1), nn.ReLU(inplace=True)]
     return nn.Sequential(*layers)
 
+
+log = logging.getLogger("plop_deploy")
 
 class VGGEncoder(nn.Module):
     """VGG16 feature stages; returns the 5 pooled stage outputs (finest first)."""
@@ -450,10 +454,29 @@ class PLOP(nn.Module):
         convolutions measured no faster and are left as they are. torch.contiguous_format restores
         the default layout; checkpoints load into the default layout either way.
         """
+        if memory_format == torch.channels_last and self.nhwc_breaks_onednn():
+            log.warning("training this model's 2-D convolutions in the default layout, not NHWC: it has a 1 x 1 "
+                        "strided convolution over fewer than 8 channels, whose NHWC weight gradient crashes "
+                        "oneDNN's AVX2 kernel (jit_avx2_1x1_convolution_bwd_weights) on this CPU")
+            return self
         for module in self.modules():
             if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
                 module.weight.data = module.weight.data.contiguous(memory_format=memory_format)
         return self
+
+    def nhwc_breaks_onednn(self) -> bool:
+        """True where NHWC training would crash: on an x86 CPU without AVX-512 (ISA class avx2 / avx2_vnni, the
+        oneDNN cap included), oneDNN's ``jit_avx2_1x1_convolution_bwd_weights`` reads out of bounds for a 1 x 1
+        convolution with stride 2 over fewer than 8 input channels in NHWC (segmentation fault on one thread,
+        a spinning hang on two: measured on an AMD EPYC Zen 3 with torch 2.13.0, e.g. 2 -> 4 channels at
+        6 x 22; 16 -> 32 and up run). Only tiny widths have such a layer (the ResNet / MobileNet downsample
+        convolutions of test configurations); VGG16 and the presets do not."""
+        from plop_runtime.cpu import cpu_isa
+
+        if cpu_isa() not in ("avx2", "avx2_vnni"):
+            return False
+        return any(isinstance(m, nn.Conv2d) and m.kernel_size == (1, 1) and m.stride != (1, 1) and m.in_channels < 8
+                   for m in self.modules())
 
 
 @torch.no_grad()

@@ -46,6 +46,7 @@ ALIGN = 64
 DEFAULT_MARGIN = 1.5
 DEFAULT_FLOOR = 1e-3
 MAX_SAMPLES = 16
+MAX_FILE_BYTES = 256 * 1024**2  # reference.bin: 3 paper-preset samples with segmentation are about 14 MB
 DTYPES = ("float32", "int64")
 METRIC = ("relative L2 error ||engine - float|| / ||float|| per output and reference sample (neighbour outputs on "
           "present rows), the largest over the samples")
@@ -210,7 +211,7 @@ def run_self_check(runner: "Runner", enforce: bool = True) -> SelfCheckResult:
     if not entry:
         return SelfCheckResult(False, runner.name, isa, "the bundle carries no reference outputs (exported before "
                                "the self-check existed): re-export it to have every load checked")
-    data = read_verified_file(runner.bundle, entry["file"])
+    data = read_verified_file(runner.bundle, entry["file"], max_file_bytes=MAX_FILE_BYTES)
     samples = read_reference(entry, data, runner.bundle)
     feeds = [inputs for inputs, _ in samples]
     got = [runner.probe_impl(f) for f in feeds]

@@ -236,3 +236,22 @@ def test_only_the_image_path_sees_the_image(model: PLOP) -> None:
         for h in handles:
             h.remove()
     assert set(PLOP.image_path) <= seen  # every listed submodule runs (a stale name would not)
+
+
+def test_nhwc_training_is_skipped_where_onednn_avx2_would_crash(monkeypatch):
+    """oneDNN's AVX2 1 x 1 weight-gradient kernel crashes in NHWC for a strided 1 x 1 convolution over fewer than
+    8 channels (measured on Zen 3): such a model keeps the default layout there, and only there."""
+    from plop_runtime import cpu
+
+    tiny_resnet = PLOP(PLOPConfig.preset("tiny").replace(image_backbone="resnet18", image_depths=(1, 1, 2, 1, 1),
+                                                          image_widths=(4, 4, 8, 8, 8)))
+    vgg = PLOP(PLOPConfig.preset("tiny"))
+    monkeypatch.setattr(cpu, "cpu_isa", lambda flags=None: "avx2")
+    assert tiny_resnet.nhwc_breaks_onednn() and not vgg.nhwc_breaks_onednn()
+    tiny_resnet.conv_memory_format_(torch.channels_last)
+    assert all(m.weight.is_contiguous() for m in tiny_resnet.modules() if isinstance(m, torch.nn.Conv2d))
+    vgg.conv_memory_format_(torch.channels_last)
+    assert any(m.weight.is_contiguous(memory_format=torch.channels_last) and not m.weight.is_contiguous()
+               for m in vgg.modules() if isinstance(m, torch.nn.Conv2d))
+    monkeypatch.setattr(cpu, "cpu_isa", lambda flags=None: "avx512_vnni")
+    assert not tiny_resnet.nhwc_breaks_onednn()
