@@ -491,9 +491,6 @@ HARMLESS_MESSAGES = (
     "Number of tensors :", "Number of histogram bins :", "Number of quantized bins :", "Percentile :",
     "Scenario :",
     "Performing symbolic shape inference",
-    # a head Gemm whose bias is an activation (the one-hot head sum): ONNX Runtime's QGemm fusion skips it,
-    # which costs nothing measurable at these sizes (the heads are a few MFLOPs)
-    "Bias of Gemm node",
 )
 log = logging.getLogger(__name__)
 

@@ -214,7 +214,8 @@ def run_self_check(runner: "Runner", enforce: bool = True) -> SelfCheckResult:
     data = read_verified_file(runner.bundle, entry["file"], max_file_bytes=MAX_FILE_BYTES)
     samples = read_reference(entry, data, runner.bundle)
     feeds = [inputs for inputs, _ in samples]
-    got = [runner.probe_impl(f) for f in feeds]
+    # copied at once: a runner may hand out buffers it reuses on its next call (ONNX Runtime's output binding)
+    got = [{k: np.array(v, copy=True) for k, v in runner.probe_impl(f).items()} for f in feeds]
     figures = output_figures([outputs for _, outputs in samples], got, feeds)
     tolerance = {k: float(v) for k, v in entry["tolerance"].items()}
     seen = isa in entry["verified"] and runner.name in entry["verified"][isa]

@@ -142,7 +142,7 @@ def test_profile_spans_batch_and_neighbours(fp16_bundle):
 
 def test_exported_plan_is_named_listed_hashed_and_described(fp16_bundle, tiny_config):
     out, fake = fp16_bundle
-    assert sorted(p.name for p in out.iterdir()) == ["model.fp16.plan", "model.onnx", "plop.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["model.fp16.plan", "model.onnx", "plop.json", "reference.bin"]
     manifest = json.loads((out / "plop.json").read_text())
     entry = manifest["files"]["tensorrt_plan"]
     assert entry == {"path": "model.fp16.plan", "sha256": _sha(out / "model.fp16.plan"),

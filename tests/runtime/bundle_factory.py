@@ -117,6 +117,18 @@ def reembed(folder: Path, m: dict, proto: Any = None) -> None:
     rehash(folder)
 
 
+def drop_self_check(folder: Path) -> None:
+    """Remove the self-check references (as in a bundle exported before they existed), re-embedded: what is left
+    to catch a graph that goes wrong only on some inputs is the per-tick output check."""
+    folder = Path(folder)
+    m = manifest(folder)
+    m.pop("self_check", None)
+    entry = m["files"].pop("reference", None)
+    if entry is not None:
+        (folder / entry["path"]).unlink()
+    reembed(folder, m)
+
+
 def rewrite_graph(folder: Path, edit: Callable[[Any], None]) -> None:
     """Apply ``edit(model_proto)`` to model.onnx, keep plop.json, re-embed and re-hash (a consistent forgery)."""
     import onnx

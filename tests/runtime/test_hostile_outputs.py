@@ -15,7 +15,7 @@ import pytest
 
 import bundle_factory as bf
 from plop_runtime import Predictor
-from plop_runtime.errors import OutputContractError, ProbeValueError
+from plop_runtime.errors import OutputContractError, ProbeValueError, SelfCheckError
 from plop_runtime.tools.replay import procedural_drive
 
 HAS_OPENVINO = __import__("importlib").util.find_spec("openvino") is not None
@@ -128,6 +128,10 @@ def test_a_graph_computing_nan_is_refused_at_load(bundle, engine, tmp_path):
 ])
 def test_bad_ego_outputs_are_flagged_invalid(bundle, frames, output, factor, problem):
     bf.rewrite_graph(bundle, _scale(output, factor))
+    # The graph goes wrong only while the ego moves: the zero probe passes, the self-check's references do not.
+    with pytest.raises(SelfCheckError, match=rf"{output} "):
+        Predictor.from_bundle(bundle, threads=1)
+    bf.drop_self_check(bundle)  # a bundle without references: the per-tick checks are what is left
     with Predictor.from_bundle(bundle, threads=1) as p:
         pred = p.predict(frames)
     h = pred.health
@@ -139,6 +143,9 @@ def test_bad_ego_outputs_are_flagged_invalid(bundle, frames, output, factor, pro
 
 def test_bad_neighbour_outputs_are_dropped_and_counted(bundle, frames):
     bf.rewrite_graph(bundle, _scale("nbr_sigma", np.nan))
+    with pytest.raises(SelfCheckError, match=r"nbr_sigma inf"):
+        Predictor.from_bundle(bundle, threads=1)
+    bf.drop_self_check(bundle)
     with Predictor.from_bundle(bundle, threads=1) as p:
         pred = p.predict(frames)
     h = pred.health
