@@ -98,10 +98,16 @@ def run(checkpoint: str, data: str, variant: str, candidates: list[str], runs: i
         for name in candidates:
             options = CANDIDATES[name]
             start = time.perf_counter()
+            # the recipe as named: the export's own search would replace it by its ISA class's first choice
             path = export_bundle(checkpoint, tmp / name, variant=variant, precision="int8", calib_data=data,
                                  eval_data=data, progress=False, report_only=("accuracy", "branches", "sensitivity"),
-                                 **options)
+                                 recipe_search=False, **options)
             manifest = json.loads((path / "plop.json").read_text())
+            q = manifest["quantization"]
+            for key, value in options.items():
+                shipped = q.get(key) if key != "heads" else q["heads"]["policy"]
+                if (list(value) if isinstance(value, tuple) else value) != shipped:
+                    raise RuntimeError(f"candidate {name}: the bundle was quantised with {key}={shipped!r}, not {value!r}")
             entry = {"options": {k: list(v) if isinstance(v, tuple) else v for k, v in options.items()},
                      "export_s": round(time.perf_counter() - start, 1)}
             for engine in engines:

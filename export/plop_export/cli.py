@@ -132,6 +132,14 @@ def main(argv: list[str] | None = None) -> int:
     except PlopError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if precision == "int8":
+        import json
+
+        shipped = json.loads((out / "plop.json").read_text())
+        if shipped["precision"] != "int8":
+            search = shipped["reports"].get("recipe_search", {})
+            print(f"note: --int8 was asked for and the bundle ships {shipped['precision']}: {search.get('why')}",
+                  file=sys.stderr)
     print(out)
     return 0
 

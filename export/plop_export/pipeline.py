@@ -324,7 +324,7 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
             parity_fp32 = verify.check_parity(pruned, fp32_ship, feeds, precision="fp32", cases=cases)
             log.info("%s", parity_fp32.table())
         reports: dict[str, Any] = {"prune": pruned.report.to_dict(), "parity": {"fp32": parity_fp32.to_dict()},
-                                   "ego_head_selection": head_selection}
+                                   "ego_head_selection": head_selection, "ego_head_selection_fp32": head_selection}
 
         config, final_path, plain_path, quantization, verdicts = _search(
             config, stages, fp32_ship, fp32_path, work, sources, pruned, feeds, cases, reports, progress, calib_data)
@@ -342,6 +342,8 @@ def export_bundle(checkpoint: str | Path | PLOP, out: str | Path, config: Export
             extra_files.update(trt_files)
 
         with stages.stage("bundle"):
+            for scratch in ("_verify_report", "ego_head_selection_fp32"):  # the search's working notes
+                reports.pop(scratch, None)
             reports["timings_s"] = dict(stages.timings)
             manifest = bundle_stage.build_manifest(
                 config=pruned.config, variant=pruned.variant, outputs=pruned.outputs, inputs=pruned.inputs,
@@ -397,7 +399,7 @@ def _search(config: ExportConfig, stages: _Stages, fp32_ship: Path, fp32_path: P
                 verdicts = _verify(sources, pruned, final_path, attempt, reports, progress, calib_data)
         except (AccuracyGateError, VerificationError) as exc:
             tried.append({"recipe": name, "passed": False, "seconds": round(time.perf_counter() - start, 1),
-                          "failures": [c.to_dict() for c in getattr(exc, "failures", [])][:20], "error": str(exc)[:1500]})
+                          "measured": _measured(getattr(exc, "report", None)), "error": str(exc)[:1500]})
             if i == len(variants) - 1:
                 summary = "; ".join(f"{t['recipe']}: {t['error'][:200]}" for t in tried)
                 raise type(exc)(f"{exc}\nno recipe of the {isa} search passed on {', '.join(config.verify.engines)} "
@@ -405,8 +407,15 @@ def _search(config: ExportConfig, stages: _Stages, fp32_ship: Path, fp32_path: P
             log.warning("recipe %r fails the gate on this %s CPU (%s); trying %r", name, isa, str(exc)[:300],
                         variants[i + 1][0])
             continue
-        tried.append({"recipe": name, "passed": True, "seconds": round(time.perf_counter() - start, 1)})
+        tried.append({"recipe": name, "passed": True, "seconds": round(time.perf_counter() - start, 1),
+                      "measured": _measured(reports.get("_verify_report"))})
+        reports.pop("_verify_report", None)
         allowed = tuple(e for e, v in verdicts.items() if v["allowed"]) or config.verify.engines
+        why = (f"the first recipe of the {isa} search that passed every gate on "
+               f"{', '.join(e for e, v in verdicts.items() if v['allowed']) or 'the engines verified'}"
+               if config.recipe_search else "recipe search disabled (--no-recipe-search)")
+        if not sources.held_out:
+            why += " (output parity only: no held-out data to check accuracy, branches and sensitivity)"
         if quantization is not None:
             speed = _int8_speed(fp32_ship, final_path, pruned, attempt.precision, allowed)
             quantization["speed_vs_fp32"] = speed
@@ -416,22 +425,43 @@ def _search(config: ExportConfig, stages: _Stages, fp32_ship: Path, fp32_path: P
                 attempt = dataclasses.replace(config, precision="fp32", quant=None)
                 final_path, plain_path, quantization = fp32_ship, fp32_path, None
                 reports["parity"].pop("int8", None)
+                reports["ego_head_selection"] = reports.get("ego_head_selection_fp32", reports["ego_head_selection"])
                 with stages.stage("verify (FP32)"):
                     verdicts = _verify(sources, pruned, final_path, attempt, reports, progress, calib_data)
+                reports.pop("_verify_report", None)
                 tried.append({"recipe": "fp32", "passed": True, "why": f"INT8 not faster: {speed['summary']}"})
+                why = (f"recipe {name!r} held, but INT8 is not faster than FP32 on the fastest verified engine of this "
+                       f"{isa} CPU ({speed['summary']}): FP32 ships (--int8-if-faster)")
                 name = "fp32"
+        elif config.quant is not None:
+            reports["ego_head_selection"] = reports.get("ego_head_selection_fp32", reports["ego_head_selection"])
+            why = f"no INT8 recipe of the {isa} search held on every engine; FP32 is the search's last resort"
+            log.warning("no INT8 recipe held on this %s CPU: the bundle ships FP32 (tried %s)", isa,
+                        ", ".join(t["recipe"] for t in tried[:-1]))
         record = {"isa": isa, "engines": list(config.verify.engines), "enabled": config.recipe_search,
-                  "order": [n for n, _ in variants], "tried": tried, "chosen": name,
-                  "why": (f"the first recipe of the {isa} search that passed every gate on "
-                          f"{', '.join(e for e, v in verdicts.items() if v['allowed']) or 'the engines verified'}"
-                          if config.recipe_search else "recipe search disabled (--no-recipe-search)")}
+                  "order": [n for n, _ in variants], "tried": tried, "chosen": name, "why": why}
         reports["recipe_search"] = record
         if quantization is not None:
             quantization["search"] = record
-        else:
-            log.warning("no INT8 recipe held on this %s CPU: the bundle ships FP32 (%s)", isa, record["why"])
         return attempt, final_path, plain_path, quantization, verdicts
     raise AssertionError("unreachable: the search has at least one recipe")
+
+
+def _measured(report) -> dict[str, Any]:
+    """What one attempt of the search measured, per engine: the gated losses and agreement, the worst branch,
+    the failed checks (a VerifyReport; {} when there is none)."""
+    if report is None:
+        return {}
+    out: dict[str, Any] = {}
+    for engine, section in report.engines.items():
+        acc = section.get("accuracy") or {}
+        branches = section.get("branches") or {}
+        worst = max(branches.items(), key=lambda kv: kv[1].get("max_rel_error", 0.0), default=None)
+        out[engine] = {"relative_loss": acc.get("relative_loss"), "top_mode_agreement": acc.get("top_mode_agreement"),
+                       "worst_branch": {"name": worst[0], "max_rel_error": worst[1].get("max_rel_error")} if worst else None,
+                       "failed": [f"{c.check} {c.item}: {c.detail}"[:300] for c in report.checks
+                                  if c.engine == engine and not c.passed][:10]}
+    return out
 
 
 def _int8_speed(fp32_path: Path, int8_path: Path, pruned, precision: str, engines: tuple[str, ...],
@@ -537,8 +567,9 @@ def _verify(sources: _Sources, pruned, final_path: Path, config: ExportConfig, r
                   f"{calib_data} has no test or val split")
         for key in checks[1:]:
             reports[key] = {"skipped": reason}
-        log.warning("accuracy, branch and sensitivity checks skipped: %s", reason)
-        return {}
+        log.warning("accuracy, branch and sensitivity checks skipped: %s; every engine checked for output parity "
+                    "only", reason)
+        checks = ("parity",)
     test_set = None
     if sources.split != "test" and isinstance(sources.test_source, (str, Path)):
         try:
@@ -550,15 +581,17 @@ def _verify(sources: _Sources, pruned, final_path: Path, config: ExportConfig, r
                                  config=config.verify, engines=config.verify.engines, checks=checks,
                                  test_samples=test_set, progress=progress)
     first = report.engines[config.verify.engines[0]]
-    reports["accuracy"] = first["accuracy"]
+    if "accuracy" in first:
+        reports["accuracy"] = first["accuracy"]
+        reports["branches"], reports["sensitivity"] = first["branches"], first["sensitivity"]
     if "accuracy_test" in first:
         reports["accuracy_test"] = first["accuracy_test"]
-    reports["branches"], reports["sensitivity"] = first["branches"], first["sensitivity"]
     reports["verification"] = {"engines": list(config.verify.engines), "passed": report.passed,
                                "checks": [c.to_dict() for c in report.checks], "timings_s": report.timings_s}
     if len(config.verify.engines) > 1:
         reports["verification"]["per_engine"] = report.engines
     log.info("%s", report.table())
+    reports["_verify_report"] = report  # for the search's record; taken out before the manifest is written
     return _judge_engines(report, config)
 
 
@@ -578,7 +611,9 @@ def _judge_engines(report, config: ExportConfig) -> dict[str, dict]:
                                    calib_method=quant.calib_method if quant else None,
                                    report_only=verify_config.report_only)
         except (AccuracyGateError, VerificationError) as exc:
-            raise type(exc)(f"{exc}{hint}") from None
+            error = type(exc)(f"{exc}{hint}")
+            error.report = report  # the search records what this attempt measured
+            raise error from None
     for engine in refused:
         log.warning("engine %s refused for this bundle (%s): the runtime will not run it", engine,
                     verdicts[engine]["reason"])

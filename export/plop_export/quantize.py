@@ -357,8 +357,12 @@ SEARCH_VARIANTS: dict[str, Callable[[QuantConfig], QuantConfig | None]] = {
 # confADE, reduced-range weights +1.29 / +1.43 %, reduced-range weights with the head stacks in float -1.03 /
 # -0.75 % (ego minADE -0.04 / -0.02 %) at 2.36x OpenVINO's FP32 speed. So on AVX2 the search starts there. VNNI
 # CPUs (exact int32 sums) lost <= 0.2 % with the recipe as given (Zen 4), which stays their first choice.
+# AVX-512 without VNNI (Skylake-X) sums u8 x s8 in saturating 16 bits like AVX2 (vpmaddubsw): given AVX2's order,
+# not measured there.
+_NO_VNNI = ("reduce-range, float heads", "reduce-range", "as given", "fp32")
 SEARCH: dict[str, tuple[str, ...]] = {
-    "avx2": ("reduce-range, float heads", "reduce-range", "as given", "fp32"),
+    "avx2": _NO_VNNI,
+    "avx512": _NO_VNNI,
     "default": ("as given", "reduce-range, float heads", "fp32"),
 }
 
@@ -368,7 +372,18 @@ def search_variants(config: QuantConfig, isa: str) -> list[tuple[str, QuantConfi
     the dynamic recipe is tried as given only (it has no calibration to vary)."""
     if config.recipe != "static-qdq":
         return [("as given", config)]
-    return [(name, SEARCH_VARIANTS[name](config)) for name in SEARCH.get(isa, SEARCH["default"])]
+    names = list(SEARCH.get(isa, SEARCH["default"]))
+    if config != QuantConfig(calib_method=config.calib_method, calib_samples=config.calib_samples,
+                             percentile=config.percentile) and "as given" in names:
+        names.remove("as given")  # a recipe the user set by hand is tried first, on any CPU
+        names.insert(0, "as given")
+    out, seen = [], []
+    for name in names:
+        variant = SEARCH_VARIANTS[name](config)
+        if variant not in seen:  # the same recipe is never calibrated and verified twice
+            seen.append(variant)
+            out.append((name, variant))
+    return out
 
 
 def quantize(fp32_path: str | Path, out_path: str | Path, config: QuantConfig, *, calib=None,

@@ -16,7 +16,7 @@ import torch
 
 from plop_runtime import selfcheck
 from plop_runtime.cpu import cpu_model, engine_isa
-from plop_runtime.errors import PlopError
+from plop_runtime.errors import ExportError, PlopError
 from plop_runtime.selfcheck import FILE_KEY, FILE_NAME, SELF_CHECK_KEY  # noqa: F401  (the pipeline's names)
 
 from .torch_runner import TorchRunner
@@ -52,7 +52,8 @@ def build_references(pruned, bundle, feeds: list[dict[str, np.ndarray]], engines
 
     feeds = [{n: f[n] for n in pruned.inputs} for f in reference_feeds(feeds, pruned.config.max_neighbours)]
     if not feeds:
-        raise PlopError("no batch-1 feed to make self-check references from")
+        raise ExportError("no batch-1 feed to make self-check references from (the parity feeds hold none): "
+                          "export with --eval-data DATA")
     with TorchRunner(pruned, mode="eager", threads=max(1, torch.get_num_threads()), name="torch") as ref:
         float_out = [{k: np.array(v) for k, v in ref.infer(f).items()} for f in feeds]
     verified: dict[str, dict[str, Any]] = {}
@@ -67,13 +68,20 @@ def build_references(pruned, bundle, feeds: list[dict[str, np.ndarray]], engines
         isa = engine_isa(engine)
         entry = verified.setdefault(isa, {"cpu": cpu_model()})
         entry[engine] = {k: round(v, 8) for k, v in selfcheck.output_figures(float_out, got, feeds).items()}
+    if not verified:
+        raise ExportError("no engine could run the graph to measure its self-check figure ("
+                          + "; ".join(f"{e}: {why}" for e, why in skipped.items())
+                          + "): a bundle whose tolerance was never measured would be refused on every load")
+    worst = max(v for isa in verified.values() for e, f in isa.items() if e != "cpu" for v in f.values())
+    if not np.isfinite(worst) or worst * margin > 1e6:
+        raise ExportError(f"the graph's self-check figure is {worst} (relative L2 error against the float model): it "
+                          f"does not compute the model; re-export it")
     tensors = selfcheck.write_reference(out, list(zip(feeds, float_out)))
     entry = {"version": selfcheck.VERSION, "file": selfcheck.FILE_KEY, "samples": len(feeds), "tensors": tensors,
              "metric": selfcheck.METRIC, "margin": margin, "floor": floor, "verified": verified,
              "tolerance": selfcheck.tolerances(verified, margin, floor)}
     if skipped:
         entry["not_measured"] = skipped
-    worst = {k: v for k, v in entry["tolerance"].items()}
     log.info("self-check references: %d samples (%.1f kB), tolerance %s", len(feeds), out.stat().st_size / 1e3,
-             ", ".join(f"{k} {v:.3g}" for k, v in worst.items()))
+             ", ".join(f"{k} {v:.3g}" for k, v in entry["tolerance"].items()))
     return entry

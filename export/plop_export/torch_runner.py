@@ -124,6 +124,9 @@ class TorchRunner(Runner):
         self._fn = None
         self._inputs = tuple(pruned.inputs)
         self._outputs = tuple(pruned.outputs)
+        # The float reference or a torch peer at its own precision (BF16, PT2E INT8), not the bundle's graph: its
+        # outputs are not the engine's, so the bundle's self-check references are not held against them.
+        self.self_check_policy = "off"
 
     @classmethod
     def from_checkpoint(cls, bundle: Bundle, checkpoint: str | Path, *, mode: str = "eager", threads: int = 2,

@@ -185,10 +185,18 @@ class SelfCheckError(EngineError):
     (an ISA or engine that computes the INT8 arithmetic differently). ``engine``, ``isa``, and per failing output
     its ``figures`` and ``tolerance``."""
 
-    def __init__(self, message: str, *, engine: str, isa: str, figures: dict, tolerance: dict) -> None:
+    def __init__(self, message: str, *, engine: str = "", isa: str = "", figures: dict | None = None,
+                 tolerance: dict | None = None) -> None:
         super().__init__(message)
-        self.engine, self.isa, self.figures, self.tolerance = engine, isa, figures, tolerance
+        self.engine, self.isa, self.figures, self.tolerance = engine, isa, figures or {}, tolerance or {}
+
+    def __reduce__(self):  # across processes (plop-bench measures each case in a worker) with its fields
+        return (_rebuild_self_check_error, (str(self), self.engine, self.isa, self.figures, self.tolerance))
 
 
 class EngineNotVerifiedError(EngineError):
     """The engine asked for failed the bundle's verification at export (plop.json ``engines``)."""
+
+
+def _rebuild_self_check_error(message: str, engine: str, isa: str, figures: dict, tolerance: dict) -> SelfCheckError:
+    return SelfCheckError(message, engine=engine, isa=isa, figures=figures, tolerance=tolerance)

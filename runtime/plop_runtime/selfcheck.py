@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
-from .errors import ManifestError, SelfCheckError
+from .errors import ManifestError, SchemaVersionError, SelfCheckError
 
 if TYPE_CHECKING:  # the runner imports this module, not the reverse
     from .engines.base import Runner
@@ -146,6 +146,8 @@ def read_reference(entry: Mapping[str, Any], data: bytes, bundle) -> list[tuple[
                                 f"{list(spec.shape)}")
         dtype = np.dtype(t["dtype"]).newbyteorder("<")
         count = math.prod(t["shape"])
+        if t["offset"] % ALIGN:
+            raise ManifestError(f"{where}: offset {t['offset']} is not {ALIGN}-byte aligned")
         if t["bytes"] != count * dtype.itemsize or t["offset"] + t["bytes"] > len(data):
             raise ManifestError(f"{where}: {t['bytes']} bytes at offset {t['offset']} do not hold shape {t['shape']} "
                                 f"inside reference.bin ({len(data)} bytes)")
@@ -155,7 +157,28 @@ def read_reference(entry: Mapping[str, Any], data: bytes, bundle) -> list[tuple[
         missing = [n for n in bundle.input_names if n not in inputs] + [n for n in bundle.output_names if n not in outputs]
         if missing:
             raise ManifestError(f"plop.json self_check: reference sample {i} lacks {missing}")
+        _check_axes(i, inputs, outputs, bundle)
     return samples
+
+
+def _check_axes(i: int, inputs: dict, outputs: dict, bundle) -> None:
+    """Each reference sample is what a tick feeds: batch 1, 1..max_neighbours rows (never N = 0: ONNX Runtime
+    aborts the process on a zero-size axis), every dynamic axis of one size across the sample's tensors."""
+    limits = {"batch": (1, 1), "neighbours": (1, bundle.config.max_neighbours)}
+    sizes: dict[str, tuple[int, str]] = {}
+    for role, tensors, specs in (("input", inputs, bundle.inputs), ("output", outputs, bundle.outputs)):
+        for spec in specs:
+            for dim, size in zip(spec.shape, tensors[spec.name].shape):
+                if isinstance(dim, int):
+                    continue
+                lo, hi = limits.get(str(dim), (1, None))
+                if size < lo or (hi is not None and size > hi):
+                    raise ManifestError(f"plop.json self_check: sample {i} {role} {spec.name!r}: axis {dim!r} is {size}, "
+                                        f"a reference holds {lo}..{hi} (one tick's tensors)")
+                seen = sizes.setdefault(str(dim), (size, spec.name))
+                if seen[0] != size:
+                    raise ManifestError(f"plop.json self_check: sample {i} {role} {spec.name!r}: axis {dim!r} is {size} "
+                                        f"but {seen[1]!r} has {seen[0]}")
 
 
 def output_figures(reference: Sequence[Mapping[str, np.ndarray]], got: Sequence[Mapping[str, np.ndarray]],
@@ -211,15 +234,29 @@ def run_self_check(runner: "Runner", enforce: bool = True) -> SelfCheckResult:
     if not entry:
         return SelfCheckResult(False, runner.name, isa, "the bundle carries no reference outputs (exported before "
                                "the self-check existed): re-export it to have every load checked")
+    if entry["version"] > VERSION:
+        raise SchemaVersionError(f"plop.json self_check is version {entry['version']}, this runtime reads up to "
+                                 f"{VERSION}: upgrade plop-runtime")
     data = read_verified_file(runner.bundle, entry["file"], max_file_bytes=MAX_FILE_BYTES)
     samples = read_reference(entry, data, runner.bundle)
     feeds = [inputs for inputs, _ in samples]
-    # copied at once: a runner may hand out buffers it reuses on its next call (ONNX Runtime's output binding)
-    got = [{k: np.array(v, copy=True) for k, v in runner.probe_impl(f).items()} for f in feeds]
+    got = []
+    for f in feeds:
+        runner.check_feeds(f)
+        # copied at once: a runner may hand out buffers it reuses on its next call (ONNX Runtime's output binding)
+        got.append({k: np.array(v, copy=True) for k, v in runner.probe_impl(f).items()})
+        runner.check_outputs(got[-1], f, when="on a self-check reference")
     figures = output_figures([outputs for _, outputs in samples], got, feeds)
     tolerance = {k: float(v) for k, v in entry["tolerance"].items()}
     seen = isa in entry["verified"] and runner.name in entry["verified"][isa]
     result = SelfCheckResult(True, runner.name, isa, "", figures, tolerance, seen)
+    other = runner.computes_at()
+    if other is not None and other != runner.bundle.precision:
+        # asked to compute at another precision than the bundle was verified at (OpenVINO's bf16 hint, a TensorRT
+        # plan in fp16 / bf16): the figures are measured and reported, not held to the verified tolerance
+        enforce = False
+        result.reason = (f"{runner.name} computes in {other}, the bundle was verified in {runner.bundle.precision}: "
+                         f"figures reported, not enforced")
     over = [(name, value, tolerance.get(name, entry["floor"])) for name, value in figures.items()
             if not value <= tolerance.get(name, entry["floor"])]
     if over:
@@ -228,7 +265,8 @@ def run_self_check(runner: "Runner", enforce: bool = True) -> SelfCheckResult:
         detail = "; ".join(f"{name} {value:.4g} > {limit:.4g}" for name, value, limit in over)
         result.passed = False
         result.reason = (f"{detail} on {isa} (tolerance from {verified}"
-                         f"{'' if seen else '; this engine on this ISA class was not verified'})")
+                         f"{'' if seen else '; this engine on this ISA class was not verified'})"
+                         + (f"; {result.reason}" if result.reason else ""))
         if not enforce:
             return result
         raise SelfCheckError(

@@ -142,7 +142,8 @@ def _verdict(allowed: bool, reason: str = "") -> dict:
 def test_auto_and_the_predictor_follow_the_exports_verdicts(tmp_path):
     folder = bundles.make_bundle(tmp_path, "no-seg")
     m = manifest(folder)
-    assert "engines" not in m  # exported without held-out data: nothing verified, every engine allowed
+    # exported without held-out data: every engine verified for output parity only, and allowed
+    assert all(v["allowed"] for v in m["engines"].values()) and set(m["engines"]) == set(ENGINES)
     m["engines"] = {"onnxruntime": _verdict(True),
                     "openvino": _verdict(False, "on avx2: accuracy val: ego_confADE +2.57 % > 2 %")}
     reembed(folder, m)
@@ -195,3 +196,82 @@ def test_the_reference_file_round_trips_without_numpy_specific_framing(tmp_path)
     command = next(t for t in tensors if t["name"] == "command")
     assert raw[command["offset"]:command["offset"] + 8] == (2).to_bytes(8, "little")  # plain little-endian
     assert json.loads(json.dumps(tensors)) == tensors
+
+
+def test_a_forged_reference_with_no_neighbour_row_is_refused_before_any_inference(tmp_path):
+    """N = 0 aborts ONNX Runtime's process: a reference sample must be what a tick feeds (batch 1, 1..N rows)."""
+    folder = bundles.make_bundle(tmp_path, "no-seg")
+    m = manifest(folder)
+    for t in m["self_check"]["tensors"]:
+        if t["sample"] == 0 and t["name"] in ("nbr_past", "nbr_mask"):
+            t["shape"][1] = 0
+            t["bytes"] = 0
+    reembed(folder, m)
+    with pytest.raises(ManifestError, match=r"sample 0 input 'nbr_past': axis 'neighbours' is 0, a reference holds 1\.\."):
+        Predictor.from_bundle(folder, engine="onnxruntime")
+
+
+def test_a_reference_whose_axes_disagree_or_whose_offset_is_unaligned_is_refused(tmp_path):
+    folder = bundles.make_bundle(tmp_path, "no-seg")
+    m = manifest(folder)
+    out = max((t for t in m["self_check"]["tensors"] if t["name"] == "nbr_coef"), key=lambda t: t["shape"][1])
+    rows = out["shape"][1]
+    assert rows > 1
+    out["shape"][1] = rows - 1
+    out["bytes"] = out["bytes"] // rows * (rows - 1)
+    reembed(folder, m)
+    with pytest.raises(ManifestError, match=r"output 'nbr_coef': axis 'neighbours' is \d+ but 'nbr_past' has"):
+        Predictor.from_bundle(folder, engine="onnxruntime")
+    m = manifest(folder)
+    out = next(t for t in m["self_check"]["tensors"] if t["name"] == "nbr_coef")
+    out["offset"] += 4
+    reembed(folder, m)
+    with pytest.raises(ManifestError, match="not 64-byte aligned"):
+        Predictor.from_bundle(folder, engine="onnxruntime")
+
+
+def test_a_newer_self_check_version_is_a_schema_error(tmp_path):
+    from plop_runtime.errors import SchemaVersionError
+
+    folder = bundles.make_bundle(tmp_path, "no-seg")
+    m = manifest(folder)
+    m["self_check"]["version"] = selfcheck.VERSION + 1
+    reembed(folder, m)
+    with pytest.raises(SchemaVersionError, match="upgrade plop-runtime"):
+        Predictor.from_bundle(folder, engine="onnxruntime")
+
+
+def test_the_self_check_error_crosses_processes_with_its_fields():
+    """plop-bench measures each case in a worker process: the error must unpickle, fields and all."""
+    import pickle
+
+    error = SelfCheckError("openvino on this avx2 CPU ...", engine="openvino", isa="avx2", figures={"ego_pi": 0.2},
+                           tolerance={"ego_pi": 0.01})
+    back = pickle.loads(pickle.dumps(error))
+    assert isinstance(back, SelfCheckError) and str(back) == str(error)
+    assert (back.engine, back.isa, back.figures, back.tolerance) == ("openvino", "avx2", {"ego_pi": 0.2}, {"ego_pi": 0.01})
+
+
+@pytest.mark.skipif(not HAS_OV, reason="needs openvino")
+def test_an_engine_asked_for_another_precision_reports_its_figure_instead_of_refusing(tmp_path):
+    """OpenVINO's bf16 hint computes otherwise than the FP32 graph the export verified: measured and said, not held
+    to the FP32 tolerance (a documented degradation); the same engine at f32 is held to it."""
+    folder = bundles.make_bundle(tmp_path, "no-seg")
+    _scale_reference_output(folder, "ego_coef", 1.2)  # far outside the tolerance
+    with pytest.raises(SelfCheckError):
+        Predictor.from_bundle(folder, engine="openvino")
+    with Predictor.from_bundle(folder, engine="openvino", precision_hint="bf16") as predictor:
+        result = predictor.runner.self_check
+    assert result.checked and not result.passed and "computes in bf16" in result.reason
+
+
+def test_the_torch_reference_is_never_held_to_the_bundles_references():
+    from plop_export.torch_runner import TorchRunner
+
+    assert TorchRunner.__init__.__code__.co_filename  # the toolchain is installed in the dev environment
+    from plop_deploy.model import PLOP
+    from plop_export.prune import prune
+    from plop_runtime.config import PLOPConfig
+
+    runner = TorchRunner(prune(PLOP(PLOPConfig.preset("tiny")).eval(), "no-seg", measure=False), mode="eager", threads=1)
+    assert runner.self_check_policy == "off"

@@ -262,6 +262,11 @@ class Runner(ABC):
         must run the graph to know (ONNX Runtime profiles) need ``feeds``."""
         return None
 
+    def computes_at(self) -> str | None:
+        """The precision this runner was asked to compute in when it is not the bundle's (None: the bundle's);
+        the load-time self-check then reports its figures instead of refusing (plop_runtime.selfcheck)."""
+        return None
+
     def describe(self) -> dict[str, Any]:
         """Engine name, threads and engine-specific settings, for logs and benchmark records."""
         return {"engine": self.name, "threads": self.threads}

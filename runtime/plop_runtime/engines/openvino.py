@@ -134,6 +134,9 @@ class OpenVinoRunner(Runner):
         report["precision_hint"] = self.precision_hint
         return report
 
+    def computes_at(self) -> str | None:
+        return "bf16" if self.precision_hint == "bf16" else None
+
     def describe(self) -> dict[str, Any]:
         return {"engine": self.name, "version": self.ov.__version__, "threads": self.threads,
                 "precision_hint": self.precision_hint, "device": self.device,

@@ -313,6 +313,10 @@ class TensorRtRunner(Runner):
         except Exception as exc:
             raise EngineError(f"tensorrt inference failed: {exc}") from exc
 
+    def computes_at(self) -> str | None:
+        """The plan's precision (fp16 / bf16 plans compute otherwise than the FP32 / INT8 graph the export verified)."""
+        return self.precision if self.precision != self.bundle.precision else None
+
     def describe(self) -> dict[str, Any]:
         return {"engine": self.name, "version": self.trt.__version__, "precision": self.precision,
                 "max_batch": self.max_batch, "plan": self.plan_source}
