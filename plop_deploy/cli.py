@@ -130,7 +130,8 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset directory")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="a checkpoint written by plop-train")
-    src.add_argument("--predictions", help="a predictions JSON written by plop-predict")
+    src.add_argument("--predictions", help="a predictions JSON written by plop-predict, or its MCAP (plop-predict "
+                                           "--bag; a folder of them)")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--json", default=None, help="write the full report here")
     p.add_argument("--plot", default=None, help="write a PNG of predictions here (with --checkpoint) and the "
@@ -191,6 +192,15 @@ def _data_parser() -> argparse.ArgumentParser:
     n.add_argument("--dataroot", required=True)
     n.add_argument("--version", default="v1.0-mini")
     n.add_argument("--out", required=True, help="dataset directory to write")
+    r = sub.add_parser("to-bag", help="write the drive logs as ROS 2 bags (standard and Autoware messages)")
+    r.add_argument("--data", required=True, help="dataset directory with logs/")
+    r.add_argument("--out", required=True, help="folder to write one rosbag2 folder per scene into")
+    r.add_argument("--split", default=None, help="only this split's scenes (dataset.json; default: every log)")
+    r.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
+    r.add_argument("--image", default="raw", choices=("raw", "jpeg"),
+                   help="camera as sensor_msgs/Image rgb8 (raw) or the log's JPEG as CompressedImage on <topic>/compressed")
+    r.add_argument("--topics", default=None, help="topics file (YAML or JSON; default: Autoware's topic names)")
+    r.add_argument("--no-progress", action="store_true")
     b = sub.add_parser("build", help="build training samples from the drive logs")
     b.add_argument("--data", required=True, help="dataset directory with logs/")
     b.add_argument("--config", required=True, help=f"preset ({', '.join(PRESETS)}) or a config JSON file")
@@ -211,6 +221,14 @@ def _run_data(args: argparse.Namespace) -> None:
         from .data.nuscenes import convert_nuscenes
 
         result = convert_nuscenes(args.dataroot, args.version, args.out)
+    elif args.command == "to-bag":
+        from plop_runtime.rosbag.topics import BagTopics
+
+        from .data.to_bag import dataset_to_bags
+
+        topics = BagTopics.load(args.topics) if args.topics else None
+        result = dataset_to_bags(args.data, args.out, split=args.split, topics=topics, storage=args.storage,
+                                 image=args.image, progress=not args.no_progress)
     else:
         from .data.build import build_samples
 

@@ -22,6 +22,13 @@ model's; T must be the dataset's horizon. An entry whose (scene, frame, agent) h
 truth in the split is an error. A ground-truth agent without an entry counts as a failure: it is
 scored as if predicted to stay where it is (every distance metric) and as missed at every k with a
 wrong top mode, and the report counts such agents under "missing".
+
+The file may also be the MCAP ``plop-predict --bag`` writes (or a folder of them): its scene is the one
+the bag recorded (``plop-data to-bag``'s drive info), each predicted sweep is matched to the drive
+log's frame of the same stamp, and the Autoware paths are put back on the model's time grid in that
+frame's ego frame (:func:`plop_runtime.rosbag.predictions.to_ego_frame`). Only the sample frames are
+scored; an agent predicted there without ground truth (the bag path predicts every tracked vehicle
+of every sweep) is counted under "unscored", not refused.
 """
 
 from __future__ import annotations
@@ -285,16 +292,21 @@ def evaluate_predictions(predictions_json: str | Path, data_dir: str | Path, spl
     path = Path(predictions_json)
     if not path.exists() and not path.is_symlink():
         raise DataError(f"predictions file {path} not found")
-    try:
-        entries = json.loads(read_regular(path, "predictions file", DataFileError, DataError))
-    except (ValueError, RecursionError) as exc:
-        raise DataError(f"predictions file {path} is not valid JSON: {exc}") from None
-    if isinstance(entries, dict) and entries.get("format") == "plop-predictions":
-        entries = entries.get("predictions")  # the plop-predict wrapper: bundle, engine, then the entries
-    if not isinstance(entries, list):
-        raise DataError(f"predictions file {path} must hold a JSON list of entries (or a plop-predictions object), "
-                        f"found {type(entries).__name__}")
-    config, truth, has_ids = _ground_truth(data_dir, split)
+    unscored = None
+    if path.suffix == ".mcap" or path.is_dir():
+        config, truth, has_ids = _ground_truth(data_dir, split)
+        entries, unscored = _bag_entries(path, Path(data_dir), truth, config)
+    else:
+        try:
+            entries = json.loads(read_regular(path, "predictions file", DataFileError, DataError))
+        except (ValueError, RecursionError) as exc:
+            raise DataError(f"predictions file {path} is not valid JSON: {exc}") from None
+        if isinstance(entries, dict) and entries.get("format") == "plop-predictions":
+            entries = entries.get("predictions")  # the plop-predict wrapper: bundle, engine, then the entries
+        if not isinstance(entries, list):
+            raise DataError(f"predictions file {path} must hold a JSON list of entries (or a plop-predictions object), "
+                            f"found {type(entries).__name__}")
+        config, truth, has_ids = _ground_truth(data_dir, split)
     evaluator = TrajectoryEvaluator(config)
     scored: set[tuple[str, int, str]] = set()
     for i, entry in enumerate(entries):
@@ -332,6 +344,46 @@ def evaluate_predictions(predictions_json: str | Path, data_dir: str | Path, spl
         "missing": {"ego": sum(k[2] == "ego" for k in missing), "nbr": sum(k[2] != "ego" for k in missing),
                     "policy": "scored as stationary and counted as missed"},
         "metrics": evaluator.summary(), "table": evaluator.table(model_name="pred")}
+    if unscored is not None:
+        report["unscored"] = unscored
     if reliability_plot is not None:
         report["reliability_plot"] = str(_reliability(report["metrics"], Path(reliability_plot)))
     return report
+
+
+def _bag_entries(path: Path, data_dir: Path, truth: dict[tuple[str, int, str], dict], config: PLOPConfig
+                 ) -> tuple[list[dict[str, Any]], int]:
+    """Predictions entries (the JSON form) from a predictions MCAP or a folder of them, at the frames with
+    ground truth; and how many agents predicted there had none."""
+    from plop_runtime.logs import DriveLog
+    from plop_runtime.rosbag.predictions import read_prediction_bag, to_ego_frame
+
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+    if not files:
+        raise DataError(f"{path} holds no .mcap predictions file")
+    scored_frames = {(scene, frame) for scene, frame, _ in truth}
+    horizon = next(iter(truth.values()))["future"].shape[0] if truth else config.horizon
+    times = config.dt * np.arange(1, horizon + 1, dtype=np.float64)  # (T,) the scored grid
+    entries: list[dict[str, Any]] = []
+    unscored = 0
+    for file in files:
+        info, sweeps = read_prediction_bag(file)
+        scene = str(info.get("scene"))
+        folder = data_dir / "logs" / scene
+        if not (folder / "log.json").is_file():
+            raise DataError(f"{file}: its scene {scene!r} has no drive log under {data_dir}/logs; score it against "
+                            "the dataset the bag was made from (plop-data to-bag)")
+        stamps = np.round(DriveLog.open(folder).timestamp * 1e9).astype(np.int64)  # (F,) ns
+        for sweep in sweeps:
+            i = int(np.searchsorted(stamps, sweep.stamp_ns))
+            frame = next((j for j in (i - 1, i) if 0 <= j < len(stamps) and abs(stamps[j] - sweep.stamp_ns) <= 1000),
+                         None)  # the same stamp, to a microsecond
+            if frame is None or (scene, frame) not in scored_frames:
+                continue
+            for agent, probabilities, xy in to_ego_frame(sweep, times, f"{file} at {sweep.stamp_ns} ns"):
+                if (scene, frame, agent) not in truth:
+                    unscored += 1
+                    continue
+                entries.append({"scene": scene, "frame": frame, "agent": agent, "probabilities": probabilities,
+                                "prediction": xy})
+    return entries, unscored
