@@ -71,7 +71,10 @@ def test_bag_frames_are_the_drive_logs_frames(dataset: Path, bags: dict[str, Pat
             da, db = a.detections, b.detections
             for name in ("track_id", "cls", "state"):
                 np.testing.assert_array_equal(getattr(da, name), getattr(db, name))
-            np.testing.assert_array_equal(da.box[:, [0, 1, 3, 4]], db.box[:, [0, 1, 3, 4]])  # the logs' float32 values
+            # positions through the map-frame round trip: equal but for 1e-13 m on coordinates that are 0 (a float64
+            # residue), sizes exact
+            np.testing.assert_allclose(da.box[:, [0, 1]], db.box[:, [0, 1]], rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(da.box[:, [3, 4]], db.box[:, [3, 4]])
             np.testing.assert_allclose(wrap_angle(da.box[:, 2] - db.box[:, 2]), 0.0, atol=1e-9)
 
 
